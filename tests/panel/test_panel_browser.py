@@ -4,10 +4,11 @@ One browser for the module; each test serves its own panel on a free 127.0.0.1 p
 real twin run through ``reconvla-ur5 run``'s ``run_episodes`` (the sim cell of conftest.py).
 Screenshots are kept under the folder the ``artifacts`` fixture prints.
 
-Marked ``slow``: software WebGL in headless chromium takes most of a 2-core machine, and
-under load these tests ran for many minutes and failed intermittently (an element detached
-while Playwright scrolled to it), so CI does not run them yet. Run them with
-``bash scripts/test.sh -m slow tests/panel``.
+Software WebGL (SwiftShader) shares the test machine's two cores with the loop, so the page
+renders its 3-D view at half resolution (viser's ``fixedDpr``), each test takes one viewport
+screenshot and crops the elements it checks from it (an element screenshot re-renders the
+page), and scrolling is one DOM call (the status block is re-rendered several times a second,
+so a locator's element can be replaced between Playwright's find and its scroll).
 """
 
 from __future__ import annotations
@@ -24,9 +25,7 @@ from playwright.sync_api import expect
 from reconvla_ur5.control import records as rec
 from reconvla_ur5.control.operator import OperatorChannel
 from reconvla_ur5.control.run import run_episodes
-from reconvla_ur5.panel.server import Choices, Panel, RunSettings
-
-pytestmark = pytest.mark.slow
+from reconvla_ur5.panel.server import CHOSEN_RGB, Choices, Panel, RunSettings
 
 TOKEN = "operator-token-123"
 TIMEOUT_MS = 60_000
@@ -98,9 +97,9 @@ def ungated(cfg):
     return cfg.replace("reliability", smd_gate=False).replace("loop", max_hold_steps=10_000)
 
 
-def open_page(browser, served: Served):
+def open_page(browser, served: Served, dpr: float = 0.5):
     page = browser.new_page()
-    page.goto(served.panel.url)
+    page.goto(f"{served.panel.url}/?fixedDpr={dpr}")
     page.get_by_role("button", name="Halt", exact=True).wait_for(timeout=TIMEOUT_MS)
     served.wait(lambda: served.panel.client_count >= 1, what="the browser's connection")
     close = page.locator(".mantine-Notification-closeButton")  # viser's "software WebGL" notice
@@ -116,13 +115,41 @@ def field(page, label: str):
     return page.locator(f"xpath=//*[normalize-space(text())='{label}']/following::input[1]")
 
 
-def coloured_pixels(png: bytes, rgb, tol=40) -> int:
+def scroll_to(page, selector: str) -> None:
+    """Scroll ``selector`` into view in one DOM call (see the module docstring)."""
+    assert page.evaluate("s => { const e = document.querySelector(s); if (e) e.scrollIntoView(); return !!e; }",
+                         selector), f"{selector} is not on the page"
+
+
+def decode(png: bytes) -> np.ndarray:
+    """A viewport screenshot (``page.screenshot()``: the page as the operator sees it) as RGB."""
     import io
 
     from PIL import Image
 
-    a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
-    return int((np.abs(a - np.array(rgb)).max(axis=2) < tol).sum())
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+
+
+def crop(shot: np.ndarray, box: dict) -> np.ndarray:
+    """The part of a viewport screenshot inside a Playwright bounding box."""
+    x0, y0 = max(int(box["x"]), 0), max(int(box["y"]), 0)
+    return shot[y0:int(box["y"] + box["height"]), x0:int(box["x"] + box["width"])]
+
+
+def eventually(page, measure, holds, timeout_s: float = 30.0):
+    """Viewport screenshots until ``holds(measure(rgb))``: software WebGL on a busy machine
+    shows a change after a varying delay. Returns the last ``(png, measurement)``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        png = page.screenshot()
+        measured = measure(decode(png))
+        if holds(measured) or time.monotonic() > deadline:
+            return png, measured
+        time.sleep(0.5)
+
+
+def coloured_pixels(rgb_image: np.ndarray, rgb, tol=40) -> int:
+    return int((np.abs(rgb_image - np.array(rgb)).max(axis=2) < tol).sum())
 
 
 def test_page_shows_robot_candidates_plots_and_cameras(browser, serve, cell, artifacts):
@@ -130,35 +157,39 @@ def test_page_shows_robot_candidates_plots_and_cameras(browser, serve, cell, art
     page = open_page(browser, s)
     page.get_by_role("button", name="Start", exact=True).click()
     s.wait(lambda: len(s.records) >= 12, what="12 steps")
-    page.locator("#reconvla-status").scroll_into_view_if_needed()  # Start scrolled the side panel
+    scroll_to(page, "#reconvla-status")  # Start scrolled the side panel down to the Run folder
     tcp = np.asarray(s.feed_tcp())
     for client in s.panel.server.get_clients().values():  # closer: the candidates are a few cm long
         client.camera.look_at = tcp + [0.02, 0.0, 0.0]
         client.camera.position = tcp + [0.35, -0.3, 0.2]
-    time.sleep(1.5)  # a few panel updates (5 Hz) reach the page
-    shot = page.screenshot(full_page=True)
-    for folder in artifacts:
-        (folder / "panel-during-trial.png").write_bytes(shot)
-    canvas = page.locator("canvas").first
-    with_robot = canvas.screenshot()
-    s.panel.urdf.show_visual = False
-    time.sleep(1.0)
-    without_robot = canvas.screenshot()
-    s.panel.urdf.show_visual = True
-    grey = (155, 160, 165)  # the UR5's DAE visuals: light grey links, blue-grey joint caps
-    assert coloured_pixels(with_robot, grey) > coloured_pixels(without_robot, grey) + 2000
-    # the chosen candidate's polyline (CHOSEN_RGB) is drawn in the 3-D view
-    assert coloured_pixels(with_robot, (30, 120, 255), tol=30) > 30
+    status = page.locator("#reconvla-status").bounding_box()
+    view = {"x": 0, "y": 0, "width": status["x"] - 20, "height": page.viewport_size["height"]}  # left of the panel
     plots = page.locator(".uplot")
     assert plots.count() == 3
-    smd_plot = plots.nth(0).locator("canvas").first.screenshot()
-    assert coloured_pixels(smd_plot, (0x1c, 0x7e, 0xd6), tol=30) > 100  # the SMD line
-    assert coloured_pixels(smd_plot, (0xe0, 0x31, 0x31), tol=30) > 10   # its (thin, dashed) threshold line
-    cqr_plot = plots.nth(1).locator("canvas").first.screenshot()
-    assert coloured_pixels(cqr_plot, (0x1c, 0x7e, 0xd6), tol=30) > 50
+    smd_box, cqr_box = (plots.nth(i).locator("canvas").first.bounding_box() for i in (0, 1))
+    grey = (155, 160, 165)  # the UR5's DAE visuals: light grey links, blue-grey joint caps
+
+    def drawn(rgb):  # what the page shows once the camera move and a few panel updates reach it
+        smd_plot, cqr_plot = crop(rgb, smd_box), crop(rgb, cqr_box)
+        return {"chosen candidate": coloured_pixels(crop(rgb, view), CHOSEN_RGB, tol=30),  # its polyline
+                "robot": coloured_pixels(crop(rgb, view), grey),
+                "SMD line": coloured_pixels(smd_plot, (0x1c, 0x7e, 0xd6), tol=30),
+                "SMD threshold": coloured_pixels(smd_plot, (0xe0, 0x31, 0x31), tol=30),  # thin, dashed
+                "chosen CQR bound": coloured_pixels(cqr_plot, (0x1c, 0x7e, 0xd6), tol=30)}
+
+    least = {"chosen candidate": 30, "SMD line": 100, "SMD threshold": 10, "chosen CQR bound": 50}
+    shot, with_robot = eventually(page, drawn, lambda d: all(d[k] > n for k, n in least.items()))
+    for folder in artifacts:
+        (folder / "panel-during-trial.png").write_bytes(shot)
+    assert all(with_robot[k] > n for k, n in least.items()), with_robot
+    s.panel.urdf.show_visual = False
+    _, without_robot = eventually(page, drawn, lambda d: d["robot"] + 2000 < with_robot["robot"])
+    s.panel.urdf.show_visual = True
+    assert with_robot["robot"] > without_robot["robot"] + 2000, (with_robot, without_robot)
     widths = page.locator("img").evaluate_all("els => els.map(e => e.naturalWidth)")
     assert 256 in widths  # scene | wrist side by side, 128 px each
     assert "zone" in page.locator("#reconvla-status").inner_text()
+    assert page.get_by_text("Task", exact=True).count() == 1  # `run --panel` offers the run settings
     page.close()
 
 
@@ -187,7 +218,7 @@ def test_halt_stops_the_twin_within_one_control_period_and_resume_needs_confirma
     time.sleep(1.0)
     assert twin.receive.getActualTCPPose() == pose and twin.sim_time_s == t_sim  # nothing streamed
     assert halt[0].reported["tcp_pose_base"] == pytest.approx(pose, abs=1e-9)
-    shot = page.screenshot(full_page=True)
+    shot = page.screenshot()
     for folder in artifacts:
         (folder / "panel-after-halt.png").write_bytes(shot)
     # Resume asks first; Cancel leaves the loop halted, Confirm resumes it
@@ -216,7 +247,7 @@ def test_smd_halt_screenshot_and_label_lands_in_the_trial_record(browser, serve,
     assert s.events(rec.EVENT_SMD_HALT)
     expect(page.locator("#reconvla-status")).to_contain_text("Halted: SMD", timeout=TIMEOUT_MS)
     time.sleep(0.5)  # the plots' last update
-    shot = page.screenshot(full_page=True)
+    shot = page.screenshot()
     for folder in artifacts:
         (folder / "panel-smd-halt.png").write_bytes(shot)
     page.get_by_role("button", name="Abort", exact=True).click()
@@ -266,7 +297,7 @@ def test_decision_period_is_the_same_with_and_without_a_browser(browser, serve, 
 
     Measured as the loop thread's own CPU time per step (``time.thread_time`` between
     consecutive step records), medians over alternating blocks without / with a page
-    (ABABAB, so drift of the machine's load cancels). CPU time rather than wall time: on this
+    (ABABABAB, so drift of the machine's load cancels). CPU time rather than wall time: on this
     shared 2-core machine other engineers' jobs move wall time by far more than 5 % from
     one second to the next, while the loop's CPU time only grows if the panel makes the
     loop itself do work (the feed's callbacks store a reference; everything else runs on
@@ -280,9 +311,9 @@ def test_decision_period_is_the_same_with_and_without_a_browser(browser, serve, 
     s.wait(lambda: len(s.records) >= 10, what="warm-up")
     blocks = {"without": [], "with": []}
     walls = {"without": [], "with": []}
-    per_block = 20
+    per_block = 25
     assert renice_browser() > 0
-    for phase in ("without", "with") * 3:
+    for phase in ("without", "with") * 4:
         page = open_page(browser, s) if phase == "with" else None
         if page is not None:
             page.set_viewport_size({"width": 640, "height": 480})
@@ -303,3 +334,56 @@ def test_decision_period_is_the_same_with_and_without_a_browser(browser, serve, 
           f"{wall['with'] * 1e3:.1f} ms (ratio {wall['with'] / wall['without']:.3f})")
     assert abs(cpu["with"] / cpu["without"] - 1.0) <= 0.05
     assert s.channel.status == "running"
+
+
+def test_campaign_panel_shows_progress_and_runs_the_spec(browser, tmp_path):
+    """``reconvla-ur5 campaign --panel`` as an operator starts it: the spec sets the cells, so
+    the run settings are hidden; Start runs the campaign; the page shows trial i of N, the cell
+    and the next set-up; the command exits when the campaign is complete (``--panel-exit``)."""
+    import re
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[2]
+    spec = tmp_path / "panel.toml"
+    spec.write_text(f'''name = "panel"
+experiment = "selection"
+seed = 5
+trials = 2
+config = "{repo / 'configs' / 'sim.toml'}"
+k = 3
+max_steps = 25
+
+[grid]
+task = ["wipes_near_red_cup"]
+mode = ["cqr"]
+smd_gate = [false]
+
+[overrides.loop]
+decision_timeout_s = 120.0
+''')
+    port, out = free_port(), tmp_path / "campaign"
+    proc = subprocess.Popen([sys.executable, "-m", "reconvla_ur5.cli", "campaign", "--spec", str(spec), "--out", str(out),
+                             "--quiet", "--panel", "--panel-port", str(port), "--panel-exit"],
+                            cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = iter(proc.stdout.readline, "")  # viser's banner, then ours
+        assert f"operator panel: http://127.0.0.1:{port}\n" in lines, "the command ended without serving"
+        page = browser.new_page()
+        page.goto(f"http://127.0.0.1:{port}/?fixedDpr=0.5")
+        page.get_by_role("button", name="Start", exact=True).wait_for(timeout=TIMEOUT_MS)
+        expect(page.get_by_text("none yet")).to_be_visible(timeout=TIMEOUT_MS)
+        assert page.get_by_text("Task", exact=True).count() == 0  # the spec decides the cells
+        page.get_by_role("button", name="Start", exact=True).click()
+        progress = page.get_by_text(re.compile(r"Trial [12] of 2"))
+        expect(progress).to_be_visible(timeout=TIMEOUT_MS)
+        expect(page.get_by_text("cell: wipes_near_red_cup / standard / cqr (K=3)")).to_be_visible(timeout=TIMEOUT_MS)
+        output, _ = proc.communicate(timeout=240)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == 0, output
+    rows = sorted((out / "results").rglob("*.json"))
+    assert [p.name for p in rows] == ["0000.json", "0001.json"]
+    assert all(json.loads(p.read_text())["steps"] >= 1 for p in rows)
+    page.close()
