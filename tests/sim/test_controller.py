@@ -10,23 +10,7 @@ import pytest
 from reconvla_ur5.robot import interface as ur
 from reconvla_ur5.sim import constants as C
 from reconvla_ur5.sim.controller import SafetyConfig, Trapezoid, rotation_error, rotvec_to_mat
-from reconvla_ur5.sim.scene import ObjectSpec, build_scene
 from reconvla_ur5.sim.twin import Twin
-
-CUBE = ObjectSpec("cube", "box", (0.02, 0.02, 0.02), 0.1, (0.8, 0.1, 0.1, 1.0), (0.45, 0.0, 0.02))
-
-
-@pytest.fixture(scope="module")
-def model():
-    return build_scene([CUBE])
-
-
-@pytest.fixture
-def twin(model):
-    tw = Twin(model)
-    yield tw
-    tw.close()
-
 
 def _pose_error(a, b):
     pa, pb = np.asarray(a), np.asarray(b)

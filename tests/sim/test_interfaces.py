@@ -8,23 +8,7 @@ from reconvla_ur5.robot import interface as ur
 from reconvla_ur5.robot import ur5
 from reconvla_ur5.sim import constants as C
 from reconvla_ur5.sim.controller import mat_to_rotvec, rotvec_to_mat
-from reconvla_ur5.sim.scene import ObjectSpec, build_scene
 from reconvla_ur5.sim.twin import Twin
-
-CUBE = ObjectSpec("cube", "box", (0.02, 0.02, 0.02), 0.1, (0.8, 0.1, 0.1, 1.0), (0.45, 0.0, 0.02))
-
-
-@pytest.fixture(scope="module")
-def model():
-    return build_scene([CUBE])
-
-
-@pytest.fixture
-def twin(model):
-    tw = Twin(model)
-    yield tw
-    tw.close()
-
 
 def test_classes_satisfy_the_robot_protocols(twin):
     assert isinstance(twin.control, ur.RTDEControl)
@@ -172,7 +156,7 @@ def test_malformed_commands_raise_value_error(twin, call):
     assert twin.receive.getSafetyMode() == ur.SAFETY_MODE_NORMAL
 
 
-def test_gripper_opens_closes_and_detects_an_object(twin):
+def test_gripper_opens_closes_and_detects_an_object(twin, cube):
     g, c, r = twin.gripper, twin.control, twin.receive
     assert not g.move(255)  # not activated yet
     g.activate()
@@ -191,7 +175,7 @@ def test_gripper_opens_closes_and_detects_an_object(twin):
     assert twin.object_pose("cube")[0][2] > 0.18  # lifted with the gripper
     # The squeeze cancels inside the gripper; what is left is the cube's weight (mj_contactForce).
     twin.sleep(0.3)
-    weight = np.array([0, 0, -CUBE.mass_kg * 9.81])
+    weight = np.array([0, 0, -cube.mass_kg * 9.81])
     wrench = np.array(r.getActualTCPForce())
     np.testing.assert_allclose(wrench[:3], weight, atol=0.05)
     cube_pos = twin.object_pose("cube")[0]
@@ -200,7 +184,7 @@ def test_gripper_opens_closes_and_detects_an_object(twin):
     assert c.setTcp([0.1, 0, 0.145, 0, 0, 0])  # a TCP 10 cm to the side: the weight now has a lever
     lever = cube_pos - np.array(r.getActualTCPPose()[:3])
     np.testing.assert_allclose(r.getActualTCPForce()[3:], np.cross(lever, weight), atol=5e-3)
-    assert np.linalg.norm(r.getActualTCPForce()[3:]) == pytest.approx(0.1 * CUBE.mass_kg * 9.81, rel=0.05)
+    assert np.linalg.norm(r.getActualTCPForce()[3:]) == pytest.approx(0.1 * cube.mass_kg * 9.81, rel=0.05)
     assert c.setTcp([0, 0, 0.145, 0, 0, 0])
     g.move_and_wait_for_pos(0)
     twin.sleep(0.6)
