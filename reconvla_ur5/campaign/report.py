@@ -37,13 +37,15 @@ import numpy as np
 from reconvla_ur5.calibration._atomic import atomic_folder
 from reconvla_ur5.campaign.spec import TABLES
 from reconvla_ur5.campaign.store import CampaignStore
-from reconvla_ur5.reliability.metrics import AGGREGATIONS, episode_metrics, wilson_interval
+from reconvla_ur5.reliability.metrics import (AGGREGATIONS, auroc_interval, episode_metrics, fisher_exact_p,
+                                              wilson_interval)
 
 BASELINE_MODE = "default"
 # The paper's task numbering (Task 1..4, then the edge variant); other tasks sort after, by name.
 TASK_ORDER = ("wipes_near_red_cup", "red_container_near_blue_bin", "tissue_box_farther_from_orange_cup",
               "yellow_box_between_cubes", "wipes_near_red_cup_edge")
 YOUDEN_ALPHA = 2.0
+AUC_RESAMPLES, AUC_SEED = 2000, 0  # bootstrap of the AUC intervals: fixed, so a report is reproducible
 # Score keys of a results row → the name printed, in the paper's order (extra CQR scorers follow CQR).
 LOOP_SCORES = (("smd", "SMD"), ("cqr_chosen", "CQR (DIS, executed candidate)"))
 INSTABILITY = (("A-PI", "A-PI"), ("A-VI", "A-VI"), ("A-AI", "A-AI"))
@@ -87,12 +89,21 @@ def _rate(rows) -> tuple[int, int, float, float, float]:
     return k, n, k / n, lo, hi
 
 
+def _versus_default(rows, base_rows, mode: str) -> tuple[float | None, float | None]:
+    """(rate − the default mode's rate, two-sided Fisher exact p of the two) — ``None`` for the
+    default mode itself or a cell without a default counterpart."""
+    if base_rows is None or mode == BASELINE_MODE:
+        return None, None
+    (s, n, p, _, _), (bs, bn, bp, _, _) = _rate(rows), _rate(base_rows)
+    return p - bp, fisher_exact_p(s, n, bs, bn)
+
+
 # ------------------------------------------------------------------------------ tables
 def success_table(rows: list[dict]):
-    """Rows ``[task, condition, gate, safety, mode, successes, n, rate, lo, hi, Δ default]``,
+    """Rows ``[task, condition, gate, safety, mode, successes, n, rate, lo, hi, Δ default, Fisher p]``,
     one per cell, then an ``all tasks`` row per (condition, gate, safety, mode)."""
     header = ["task", "condition", "smd_gate", "safety", "mode", "successes", "n", "rate", "wilson_lo",
-              "wilson_hi", "diff_to_default"]
+              "wilson_hi", "diff_to_default", "fisher_p_vs_default"]
     key = lambda r: (r["task"], r["condition"], _gate(r), r.get("safety_mode"), r["mode"])  # noqa: E731
     cells = _group(rows, key)
     tasks = _tasks(rows)
@@ -103,10 +114,8 @@ def success_table(rows: list[dict]):
         groups.append(("all tasks", pooled))
     for _, group in groups:
         for k in sorted(group, key=lambda k: (k[1], k[2], str(k[3]), _mode_order(k[4]))):
-            s, n, p, lo, hi = _rate(group[k])
             base = group.get(k[:4] + (BASELINE_MODE,))
-            diff = None if base is None or k[4] == BASELINE_MODE else p - _rate(base)[2]
-            table.append([*k[:4], k[4], s, n, p, lo, hi, diff])
+            table.append([*k[:4], k[4], *_rate(group[k]), *_versus_default(group[k], base, k[4])])
     return header, table
 
 
@@ -135,9 +144,10 @@ def labelled(rows: list[dict]) -> list[dict]:
 
 def metrics_table(rows: list[dict], aggregation: str):
     """One row per score: n_success, n_failure, |ρ|, A12, d (Cliff's delta magnitude),
-    Cohen's d, AUC (failure positive) — ``n/a`` where the score is missing or one outcome is."""
+    Cohen's d, AUC (failure positive) with its 95 % bootstrap interval (episodes resampled,
+    successes and failures apart) — ``n/a`` where the score is missing or one outcome is."""
     header = ["method", "aggregation", "n_success", "n_failure", "abs_spearman_rho", "A12", "d_cliff_magnitude",
-              "cohens_d_pooled", "AUC_failure_positive"]
+              "cohens_d_pooled", "AUC_failure_positive", "AUC_lo", "AUC_hi"]
     lab = labelled(rows)
     table = []
     for key, label in _score_names(rows):
@@ -147,11 +157,12 @@ def metrics_table(rows: list[dict], aggregation: str):
         x = np.array([v for v, _ in vals], dtype=float)
         n_s, n_f = int(ok.sum()), int((~ok).sum())
         if n_s == 0 or n_f == 0:
-            table.append([label, aggregation, n_s, n_f, None, None, None, None, None])
+            table.append([label, aggregation, n_s, n_f] + [None] * 7)
             continue
         m = episode_metrics(x, ok)
         table.append([label, aggregation, n_s, n_f, abs(m["spearman"]) if math.isfinite(m["spearman"]) else None,
-                      m["a12"], m["cliff_delta"], m["cohens_d"], m["auroc"]])
+                      m["a12"], m["cliff_delta"], m["cohens_d"], m["auroc"],
+                      *auroc_interval(x, ok, n_resamples=AUC_RESAMPLES, seed=AUC_SEED)])
     return header, table
 
 
@@ -181,10 +192,11 @@ def threshold_analysis(root: Path, rows: list[dict], artifact_threshold: float |
 
 
 def shift_table(rows: list[dict]):
-    """Task × condition rows, one column group per mode: rate [Wilson], Δ to default."""
+    """Task × condition rows, one column group per mode: rate [Wilson], Δ to default, Fisher p."""
     modes = sorted({r["mode"] for r in rows}, key=_mode_order)
     header = ["task", "condition"] + [f"{m}_{c}" for m in modes for c in ("successes", "n", "rate", "wilson_lo",
-                                                                          "wilson_hi", "diff_to_default")]
+                                                                          "wilson_hi", "diff_to_default",
+                                                                          "fisher_p_vs_default")]
     cells = _group(rows, lambda r: (r["task"], r["condition"], r["mode"]))
     conds = ("standard", "lighting", "camera", "clutter")
     order = _tasks(rows)
@@ -196,28 +208,30 @@ def shift_table(rows: list[dict]):
         base = cells.get((task, cond, BASELINE_MODE))
         for m in modes:
             c = cells.get((task, cond, m))
-            if not c:
-                line += [None] * 6
-                continue
-            s, n, p, lo, hi = _rate(c)
-            line += [s, n, p, lo, hi, None if base is None or m == BASELINE_MODE else p - _rate(base)[2]]
+            line += [*_rate(c), *_versus_default(c, base, m)] if c else [None] * 7
         table.append(line)
     return header, table
 
 
 def edge_table(rows: list[dict]):
-    """Per SMD-gate setting: protective stops, proactive halts (SMD halt, no protective stop),
-    missed detections (gate on and a protective stop), zones at the halts."""
-    header = ["setting", "n", "protective_stops", "ps_wilson_lo", "ps_wilson_hi", "proactive_smd_halts",
-              "halt_wilson_lo", "halt_wilson_hi", "missed_detections", "zone_at_halt", "successes"]
+    """Per SMD-gate setting: protective stops (with the gate: Fisher exact p against no gate),
+    proactive halts (SMD halt, no protective stop), missed detections (gate on and a protective
+    stop), zones at the halts."""
+    header = ["setting", "n", "protective_stops", "ps_wilson_lo", "ps_wilson_hi", "ps_fisher_p_vs_no_gate",
+              "proactive_smd_halts", "halt_wilson_lo", "halt_wilson_hi", "missed_detections", "zone_at_halt",
+              "successes"]
     table = []
-    for gate, group in sorted(_group(rows, _gate).items(), key=lambda kv: kv[0] == "SMD gate"):
+    groups = _group(rows, _gate)
+    stops = {gate: (sum(bool(r["protective_stop"]) for r in group), len(group)) for gate, group in groups.items()}
+    for gate, group in sorted(groups.items(), key=lambda kv: kv[0] == "SMD gate"):
         n = len(group)
-        ps = sum(bool(r["protective_stop"]) for r in group)
+        ps = stops[gate][0]
+        p_vs = (fisher_exact_p(ps, n, *stops["no SMD gate"])
+                if gate == "SMD gate" and "no SMD gate" in stops else None)
         halts = sum(bool(r["halted_by_smd"]) and not r["protective_stop"] for r in group)
         zones = Counter(r.get("halt_zone") for r in group if r.get("halted_by_smd"))
         missed = ps if gate == "SMD gate" else None
-        table.append([gate, n, ps, *wilson_interval(ps, n), halts if gate == "SMD gate" else None,
+        table.append([gate, n, ps, *wilson_interval(ps, n), p_vs, halts if gate == "SMD gate" else None,
                       *(wilson_interval(halts, n) if gate == "SMD gate" else (None, None)), missed,
                       ", ".join(f"{z}: {c}" for z, c in sorted(zones.items(), key=lambda kv: str(kv[0]))) or "-",
                       sum(bool(r["success"]) for r in group)])
@@ -330,11 +344,11 @@ def plot_smd_traces(root: Path, rows: list[dict], threshold: float | None, path:
 
 # ------------------------------------------------------------------------------ report
 def _render(header, table) -> tuple[str, str]:
-    def cell(v):
-        if isinstance(v, float):
-            return _fmt(v)
+    def cell(name, v):
+        if isinstance(v, float):  # p-values span orders of magnitude: two significant digits
+            return f"{v:.2g}" if "fisher_p" in name and math.isfinite(v) else _fmt(v)
         return "n/a" if v is None else v
-    return _md_table(header, [[cell(v) for v in r] for r in table]), _csv(header, table)
+    return _md_table(header, [[cell(h, v) for h, v in zip(header, r)] for r in table]), _csv(header, table)
 
 
 def build_report(root: Path, out: Path | None = None, tables: tuple[str, ...] | None = None) -> Path:

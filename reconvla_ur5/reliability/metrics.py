@@ -15,7 +15,9 @@ function           meaning                                                 good
 ``auroc``          ROC-AUC, failure = positive class (= 1 − A12)           high
 =================  =====================================================  =========
 
-``wilson_interval`` gives the Wilson score interval of a success rate.
+``auroc_interval`` gives a bootstrap interval of the AUC; ``wilson_interval`` the Wilson
+score interval of a success rate; ``fisher_exact_p`` the two-sided Fisher exact test of two
+success rates.
 """
 
 from __future__ import annotations
@@ -114,6 +116,26 @@ def auroc(scores, success) -> float:
     return 1.0 - _u_success(s, ok) / (n_s * n_f)
 
 
+def auroc_interval(scores, success, *, confidence: float = 0.95, n_resamples: int = 2000,
+                   seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap interval of :func:`auroc`: successes and failures are resampled
+    separately, each keeping its size (so every resample has both outcomes, and the design —
+    how many trials succeeded — is held fixed). Deterministic for a given ``seed``."""
+    s, ok = _groups(scores, success)
+    if not 0.0 < float(confidence) < 1.0:
+        raise ValueError(f"confidence must be in (0, 1); got {confidence!r}")
+    if isinstance(n_resamples, bool) or int(n_resamples) != n_resamples or n_resamples < 100:
+        raise ValueError(f"n_resamples must be an integer >= 100; got {n_resamples!r}")
+    rng = np.random.default_rng(seed)
+    g, f = s[ok], s[~ok]
+    resampled = np.concatenate([g[rng.integers(0, g.size, size=(int(n_resamples), g.size))],
+                                f[rng.integers(0, f.size, size=(int(n_resamples), f.size))]], axis=1)
+    u_success = rankdata(resampled, axis=1)[:, :g.size].sum(axis=1) - g.size * (g.size + 1) / 2
+    auc = 1.0 - u_success / (g.size * f.size)
+    lo, hi = np.quantile(auc, [(1 - confidence) / 2, (1 + confidence) / 2])
+    return float(lo), float(hi)
+
+
 def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
     """Wilson score interval (no continuity correction) for ``successes`` out of ``n``;
     ``z`` = 1.96 gives 95 %. Returns ``(low, high)`` within [0, 1]."""
@@ -131,6 +153,18 @@ def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, flo
     centre = (p + z2n / 2) / (1 + z2n)
     half = z / (1 + z2n) * math.sqrt(p * (1 - p) / n + z2n / (4 * n))
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def fisher_exact_p(successes_a: int, n_a: int, successes_b: int, n_b: int) -> float:
+    """Two-sided Fisher exact test that two success rates are equal (scipy's, on the 2×2
+    table of successes and failures)."""
+    from scipy.stats import fisher_exact
+
+    for k, n in ((successes_a, n_a), (successes_b, n_b)):
+        if isinstance(k, bool) or isinstance(n, bool) or int(k) != k or int(n) != n or n < 1 or not 0 <= k <= n:
+            raise ValueError(f"need integer counts with n >= 1 and 0 <= successes <= n; got {k!r} of {n!r}")
+    table = [[int(successes_a), int(n_a - successes_a)], [int(successes_b), int(n_b - successes_b)]]
+    return float(fisher_exact(table, alternative="two-sided").pvalue)
 
 
 def episode_metrics(scores, success) -> dict[str, float]:

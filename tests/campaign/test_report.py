@@ -8,7 +8,7 @@ import json
 
 import numpy as np
 import pytest
-from scipy.stats import binomtest, spearmanr
+from scipy.stats import binomtest, fisher_exact, spearmanr
 from sklearn.metrics import roc_auc_score
 
 from reconvla_ur5 import cli
@@ -67,6 +67,10 @@ def test_report_tables_and_plots(campaign, capsys):
         assert float(line["wilson_lo"]) == pytest.approx(ci.low) and float(line["wilson_hi"]) == pytest.approx(ci.high)
     base, cqr = succ[("no SMD gate", "default")], succ[("no SMD gate", "cqr")]
     assert float(cqr["diff_to_default"]) == pytest.approx(float(cqr["rate"]) - float(base["rate"]))
+    table = [[int(cqr["successes"]), int(cqr["n"]) - int(cqr["successes"])],
+             [int(base["successes"]), int(base["n"]) - int(base["successes"])]]
+    assert float(cqr["fisher_p_vs_default"]) == pytest.approx(fisher_exact(table).pvalue)
+    assert base["fisher_p_vs_default"] == ""
 
     # Metrics: halted trials left out; AUC (failure positive) and |rho| as scikit-learn / scipy give them.
     lab = [r for r in rows if not r["halted_by_smd"]]
@@ -79,6 +83,7 @@ def test_report_tables_and_plots(campaign, capsys):
         m = metrics[label]
         assert int(m["n_success"]) == ok.sum() and int(m["n_failure"]) == (~ok).sum()
         assert float(m["AUC_failure_positive"]) == pytest.approx(roc_auc_score(~ok, x))
+        assert float(m["AUC_lo"]) <= float(m["AUC_failure_positive"]) <= float(m["AUC_hi"])
         assert float(m["abs_spearman_rho"]) == pytest.approx(abs(spearmanr(x, ok).statistic))
         a12 = float(m["A12"])
         assert float(m["d_cliff_magnitude"]) == pytest.approx(2 * abs(a12 - 0.5))
@@ -106,6 +111,7 @@ def test_report_tables_and_plots(campaign, capsys):
     assert edge["SMD gate"]["n"] == "2" and edge["SMD gate"]["protective_stops"] == "1"
     assert edge["SMD gate"]["proactive_smd_halts"] == "1" and edge["SMD gate"]["zone_at_halt"] == "warning: 1"
     assert edge["no SMD gate"]["protective_stops"] == "0" and edge["no SMD gate"]["n"] == "6"
+    assert float(edge["SMD gate"]["ps_fisher_p_vs_no_gate"]) == pytest.approx(fisher_exact([[1, 1], [0, 6]]).pvalue)
 
 
 def test_report_refuses_a_folder_that_is_no_campaign(tmp_path, capsys):

@@ -97,3 +97,63 @@ def test_bad_input():
         metrics.a12([1.0, 2.0], [0.5, 1.0])
     with pytest.raises(ValueError, match="constant"):
         metrics.spearman([1.0, 1.0, 1.0], [1, 0, 1])
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_auroc_interval_agrees_with_scipy_bootstrap(seed):
+    """Both resample failures and successes independently (two-sample percentile bootstrap);
+    the intervals differ only by Monte Carlo error."""
+    from scipy.stats import bootstrap
+
+    s, ok = _data(seed, n=80)
+    lo, hi = metrics.auroc_interval(s, ok, n_resamples=4000, seed=seed)
+    auc = lambda fail, succ, axis=-1: np.mean(  # noqa: E731 — P(fail > succ) + ½P(=), batched over axis 0
+        (fail[..., :, None] > succ[..., None, :]) + 0.5 * (fail[..., :, None] == succ[..., None, :]), axis=(-2, -1))
+    ref = bootstrap((s[~ok], s[ok]), auc, method="percentile", n_resamples=4000, vectorized=True,
+                    random_state=seed).confidence_interval
+    assert lo <= metrics.auroc(s, ok) <= hi
+    assert lo == pytest.approx(ref.low, abs=0.03) and hi == pytest.approx(ref.high, abs=0.03)
+    assert metrics.auroc_interval(s, ok, n_resamples=4000, seed=seed) == (lo, hi)  # seeded
+
+
+def test_auroc_interval_covers_the_known_auc():
+    """Failures ~ N(δ, 1), successes ~ N(0, 1): AUC = Φ(δ/√2); the 95 % interval covers it in
+    about 95 % of 200 campaigns of 24 successes and 56 failures."""
+    from scipy.stats import norm
+
+    delta = 0.8
+    truth = norm.cdf(delta / np.sqrt(2))
+    rng = np.random.default_rng(0)
+    covered = 0
+    for i in range(200):
+        s = np.concatenate([rng.normal(0, 1, 24), rng.normal(delta, 1, 56)])
+        ok = np.arange(80) < 24
+        lo, hi = metrics.auroc_interval(s, ok, n_resamples=500, seed=i)
+        covered += lo <= truth <= hi
+    assert 0.88 <= covered / 200 <= 0.99
+
+
+def test_fisher_exact_p_by_the_hypergeometric_sum():
+    """19/20 vs 7/20: the two-sided p sums the tables as or less likely than the observed one."""
+    from math import comb
+
+    def p_table(k):  # k successes in group a, margins fixed (26 successes, 40 trials, 20 each)
+        return comb(20, k) * comb(20, 26 - k) / comb(40, 26)
+
+    observed = p_table(19)
+    expected = sum(p_table(k) for k in range(6, 21) if p_table(k) <= observed * (1 + 1e-7))
+    assert metrics.fisher_exact_p(19, 20, 7, 20) == pytest.approx(expected, rel=1e-9)
+    assert metrics.fisher_exact_p(19, 20, 7, 20) == pytest.approx(0.00014, abs=1e-5)
+    assert metrics.fisher_exact_p(5, 10, 5, 10) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="0 <= successes <= n"):
+        metrics.fisher_exact_p(3, 2, 1, 2)
+
+
+def test_auroc_interval_bad_input():
+    s, ok = _data(0)
+    with pytest.raises(ValueError, match="confidence"):
+        metrics.auroc_interval(s, ok, confidence=1.5)
+    with pytest.raises(ValueError, match="n_resamples"):
+        metrics.auroc_interval(s, ok, n_resamples=10)
+    with pytest.raises(ValueError, match="both successes and failures"):
+        metrics.auroc_interval(s, np.ones_like(ok))
