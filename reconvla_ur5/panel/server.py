@@ -53,6 +53,7 @@ SAFETY_MODES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 
 HEAVY_PERIOD_S = 0.5
 ZONE_COLOURS = {"safe": "#2f9e44", "warning": "#f08c00", "failure": "#e03131"}
 CHOSEN_RGB = (30, 120, 255)
+OBJECT_MOVE_M, OBJECT_TURN = 5e-4, 2e-3  # smallest object move (m, quaternion component) sent to browsers
 CAMERAS = ("scene", "wrist")
 BASE_LINK_WXYZ = (0.0, 0.0, 0.0, 1.0)  # URDF base_link is UR's Base turned by π about z (sim/constants.py)
 
@@ -417,9 +418,12 @@ class Panel:
         label_text = (f"Label for **{trial['name']}**" + (" — *waiting for your label*"
                                                           if self.channel.status == "labelling" else "")
                       if trial else "No trial yet.")
-        for controls in list(self._clients.values()):
-            controls.unlock.disabled = not allowed
-            controls.label_for.content = label_text
+        for client_id, controls in list(self._clients.items()):
+            try:
+                controls.unlock.disabled = not allowed
+                controls.label_for.content = label_text
+            except RuntimeError:  # the browser left while this ran: viser removed its widgets
+                self._clients.pop(client_id, None)
 
     def _draw_robot(self) -> None:
         r = self.feed.latest()
@@ -476,7 +480,10 @@ class Panel:
         if twin is not None:
             for name, node in self._object_nodes.items():
                 pos, quat = twin.object_pose(name)
-                node.position, node.wxyz = pos, quat
+                # resting objects jitter by micrometres: only a visible move is worth a message
+                if (np.abs(np.asarray(pos) - node.position).max() > OBJECT_MOVE_M
+                        or np.abs(np.asarray(quat) - node.wxyz).max() > OBJECT_TURN):
+                    node.position, node.wxyz = pos, quat
 
     def _read_status(self, trial: dict) -> dict:
         r = self.feed.latest()

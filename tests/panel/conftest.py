@@ -97,6 +97,7 @@ def browser():
         ctx = pw.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, args=CHROMIUM_ARGS,
                                                     headless=True, viewport={"width": 1280, "height": 860})
         ctx.profile = profile
+        ctx.set_default_timeout(60_000)  # no Playwright call may wait for ever on a starved renderer
         yield ctx
         ctx.close()
 
