@@ -224,8 +224,7 @@ def edge_table(rows: list[dict]):
     groups = _group(rows, _gate)
     stops = {gate: (sum(bool(r["protective_stop"]) for r in group), len(group)) for gate, group in groups.items()}
     for gate, group in sorted(groups.items(), key=lambda kv: kv[0] == "SMD gate"):
-        n = len(group)
-        ps = stops[gate][0]
+        ps, n = stops[gate]
         p_vs = (fisher_exact_p(ps, n, *stops["no SMD gate"])
                 if gate == "SMD gate" and "no SMD gate" in stops else None)
         halts = sum(bool(r["halted_by_smd"]) and not r["protective_stop"] for r in group)

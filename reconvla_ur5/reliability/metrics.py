@@ -136,15 +136,21 @@ def auroc_interval(scores, success, *, confidence: float = 0.95, n_resamples: in
     return float(lo), float(hi)
 
 
-def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
-    """Wilson score interval (no continuity correction) for ``successes`` out of ``n``;
-    ``z`` = 1.96 gives 95 %. Returns ``(low, high)`` within [0, 1]."""
+def _counts(successes, n) -> tuple[int, int]:
+    """``(successes, n)`` as ints, checked: integers, ``n >= 1``, ``0 <= successes <= n``."""
     if isinstance(successes, bool) or isinstance(n, bool) or int(successes) != successes \
             or int(n) != n:
         raise ValueError(f"successes and n must be integers; got {successes!r}, {n!r}")
     k, n = int(successes), int(n)
     if n < 1 or not 0 <= k <= n:
         raise ValueError(f"need n >= 1 and 0 <= successes <= n; got successes={k}, n={n}")
+    return k, n
+
+
+def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
+    """Wilson score interval (no continuity correction) for ``successes`` out of ``n``;
+    ``z`` = 1.96 gives 95 %. Returns ``(low, high)`` within [0, 1]."""
+    k, n = _counts(successes, n)
     z = float(z)
     if not (np.isfinite(z) and z > 0):
         raise ValueError(f"z must be a positive finite number; got {z}")
@@ -160,10 +166,8 @@ def fisher_exact_p(successes_a: int, n_a: int, successes_b: int, n_b: int) -> fl
     table of successes and failures)."""
     from scipy.stats import fisher_exact
 
-    for k, n in ((successes_a, n_a), (successes_b, n_b)):
-        if isinstance(k, bool) or isinstance(n, bool) or int(k) != k or int(n) != n or n < 1 or not 0 <= k <= n:
-            raise ValueError(f"need integer counts with n >= 1 and 0 <= successes <= n; got {k!r} of {n!r}")
-    table = [[int(successes_a), int(n_a - successes_a)], [int(successes_b), int(n_b - successes_b)]]
+    (ka, na), (kb, nb) = _counts(successes_a, n_a), _counts(successes_b, n_b)
+    table = [[ka, na - ka], [kb, nb - kb]]
     return float(fisher_exact(table, alternative="two-sided").pvalue)
 
 
