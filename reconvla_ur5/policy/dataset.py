@@ -12,6 +12,8 @@ repeat its last action and are flagged as padding (``action_is_pad``).
 from __future__ import annotations
 
 import json
+import os
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +27,21 @@ IMAGE_KEY = "observation.images.{camera}"
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 TIMESTAMP_TOLERANCE_S = 1e-4  # LeRobotDataset's default tolerance_s
+
+
+@contextmanager
+def scheduling_kept():
+    """Restore the calling thread's scheduling policy afterwards, around LeRobot's video
+    encoding (``save_episode``, ``finalize``). SVT-AV1, LeRobot's encoder, run as root makes
+    the calling thread SCHED_FIFO 99, and every thread started after it inherits that; in a
+    process that goes on to run the loop, torch and the panel, real-time threads contending
+    for the interpreter lock starved each other until the test run hung."""
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        if os.sched_getscheduler(0) != policy or os.sched_getparam(0) != param:
+            os.sched_setscheduler(0, policy, param)
 
 
 def demo_features(cameras: tuple[str, ...] = ("scene", "wrist"), image_hw: tuple[int, int] = (128, 128)) -> dict:
@@ -222,6 +239,8 @@ def write_synthetic_demos(root: str | Path, episodes: int = 4, length: int = 20,
                           IMAGE_KEY.format(camera="wrist"): wrist,
                           STATE_KEY: state, ACTION_KEY: action, "task": tasks[task]})
             pos = target
-        ds.save_episode()
-    ds.finalize()
+        with scheduling_kept():
+            ds.save_episode()
+    with scheduling_kept():
+        ds.finalize()
     return Path(root)

@@ -34,6 +34,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the first mujoco import
 
 from reconvla_ur5.files import write_json_atomic  # noqa: E402
+from reconvla_ur5.policy.dataset import scheduling_kept  # noqa: E402
 from reconvla_ur5.robot.arm import RobotFault  # noqa: E402
 from reconvla_ur5.robot.state import ACTION_DIM, STATE_DIM, action_from_target  # noqa: E402
 from reconvla_ur5.sim.conditions import condition_names, load_condition  # noqa: E402
@@ -163,7 +164,8 @@ def record(tasks: list[Task], condition: str, episodes: int, seed: int, out: Pat
                 if ep["success"]:
                     for frame in frames:
                         dataset.add_frame({**frame, "task": task.instruction})
-                    dataset.save_episode()
+                    with scheduling_kept():
+                        dataset.save_episode()
                     ep_index, n_recorded = n_recorded, n_recorded + 1
                 record_ = {"task": task.name, "instruction": task.instruction, "condition": condition,
                            "mode": "expert", "seed": seed + i, "success": ep["success"], "halted_by_smd": False,
@@ -185,7 +187,8 @@ def record(tasks: list[Task], condition: str, episodes: int, seed: int, out: Pat
                 write_json_atomic(partial / "summary.json", summary)
     finally:
         env.close()
-        dataset.finalize()
+        with scheduling_kept():
+            dataset.finalize()
     if out.exists():
         shutil.rmtree(out)
     os.replace(partial, out)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from reconvla_ur5.policy.compact import CompactFlowConfig, CompactFlowPolicy
-from reconvla_ur5.policy.dataset import ACTION_KEY, IMAGE_KEY, STATE_KEY, demo_features
+from reconvla_ur5.policy.dataset import ACTION_KEY, IMAGE_KEY, STATE_KEY, demo_features, scheduling_kept
 from reconvla_ur5.robot.state import TOOL_DOWN_REFERENCE_XYZW, canonical_quat_xyzw
 
 TASKS = ("move the red cube near the blue bin", "move the wipes near the red cup")
@@ -43,8 +43,10 @@ def write_demos(root: Path, episodes: int, length: int, seed: int = 0,
             ds.add_frame({k: v for k, v in frame.items() if k in features or k == "task"})
             states.append(state)
             pos = pos + action[:3]
-        ds.save_episode()
-    ds.finalize()
+        with scheduling_kept():
+            ds.save_episode()
+    with scheduling_kept():
+        ds.finalize()
     return root, np.asarray(states, dtype=np.float64)
 
 
