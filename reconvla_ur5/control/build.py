@@ -86,7 +86,7 @@ def open_ur5(cfg: LoopConfig):
     if missing:
         raise ValueError(f"{cfg.source}: [cameras.{missing[0]}] missing; the ur5 backend needs a source "
                          f"for every camera in [loop] cameras")
-    backend = URRTDEBackend(cfg.robot.host, cfg.robot.rtde_frequency_hz)
+    backend = URRTDEBackend(cfg.robot.host, cfg.robot.rtde_frequency_hz, rt_priority=cfg.robot.rtde_rt_priority)
     cameras = {}
     try:
         for name in cfg.loop.cameras:

@@ -2,7 +2,7 @@
 
 Sections (every key optional; defaults are the dataclasses below)::
 
-    [robot]        kind = "twin" | "ur5", host, rtde_frequency_hz
+    [robot]        kind = "twin" | "ur5", host, rtde_frequency_hz, rtde_rt_priority
     [servo]        rate_hz (125 CB / 500 e-series), lookahead_s, gain, ... (robot.arm.ServoConfig)
     [kinematics]   base_frame, tool_frame, tcp_offset (x, y, z, rx, ry, rz in the tool frame)
     [safety]       mode = "enforce" | "observe", clamps and zone thresholds (robot.safety.SafetyConfig)
@@ -40,12 +40,15 @@ DEFAULT_CONFIG = REPO_ROOT / "configs" / "sim.toml"
 @dataclass(frozen=True)
 class RobotConfig:
     """``kind`` picks the backend; ``host`` is the controller's address and
-    ``rtde_frequency_hz`` its RTDE rate (``ur5``; −1: ur_rtde's choice). The twin runs on its
+    ``rtde_frequency_hz`` its RTDE rate (``ur5``; −1: ur_rtde's choice); ``rtde_rt_priority``
+    the real-time priority ur_rtde gives the thread that connects (−1: none; see
+    :class:`~reconvla_ur5.robot.ur_rtde_backend.URRTDEBackend` for why). The twin runs on its
     simulated clock (``waitPeriod`` advances physics), so episodes are deterministic."""
 
     kind: str = "twin"
     host: str = ""
     rtde_frequency_hz: float = -1.0
+    rtde_rt_priority: int = -1
 
 
 @dataclass(frozen=True)

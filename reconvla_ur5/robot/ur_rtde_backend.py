@@ -19,10 +19,16 @@ class URRTDEBackend:
     """``.control`` / ``.receive`` / ``.dashboard`` / ``.gripper`` on a real controller.
 
     ``frequency_hz`` is the RTDE rate (−1: ur_rtde picks 500 Hz on e-series, 125 Hz on CB).
+    ``rt_priority`` is passed to both RTDE interfaces. On a real-time kernel ur_rtde's own
+    default (0) makes the *constructing* thread SCHED_FIFO at the highest priority, and every
+    thread started after it inherits that: the policy's, the panel's, the camera readers'.
+    Real-time Python threads contending for one interpreter lock starve each other (a test
+    run hung that way after SVT-AV1 did the same, see ``policy/dataset.py``), so the default
+    here (−1) leaves scheduling to the OS.
     """
 
     def __init__(self, host: str, frequency_hz: float = -1.0, gripper_port: int = GRIPPER_PORT,
-                 connect_timeout_ms: int = 2000):
+                 connect_timeout_ms: int = 2000, rt_priority: int = -1):
         # Imported here so that the twin-only paths never load the native extension.
         import dashboard_client
         import rtde_control
@@ -32,8 +38,8 @@ class URRTDEBackend:
         self.dashboard = dashboard_client.DashboardClient(host)
         self.dashboard.connect(connect_timeout_ms)
         try:
-            self.receive = rtde_receive.RTDEReceiveInterface(host, frequency_hz)
-            self.control = rtde_control.RTDEControlInterface(host, frequency_hz)
+            self.receive = rtde_receive.RTDEReceiveInterface(host, frequency_hz, rt_priority=rt_priority)
+            self.control = rtde_control.RTDEControlInterface(host, frequency_hz, rt_priority=rt_priority)
         except RuntimeError as err:
             self.dashboard.disconnect()
             raise ConnectionError(f"ur_rtde could not connect to {host}: {err}") from err
