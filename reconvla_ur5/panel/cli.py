@@ -51,7 +51,8 @@ def serve_run(args, cfg, command: str = "run") -> int:
     """``run --panel``: serve the panel; each Start runs ``run_episodes`` with its settings."""
     from reconvla_ur5.control.operator import OperatorChannel
     from reconvla_ur5.control.run import describe, run_episodes
-    from reconvla_ur5.panel.server import Choices, Panel, RunSettings
+    from reconvla_ur5.panel.protocol import Choices, RunSettings
+    from reconvla_ur5.panel.server import Panel
     from reconvla_ur5.sim.conditions import condition_names
     from reconvla_ur5.sim.tasks import task_names
 
@@ -82,7 +83,8 @@ def serve_campaign(args, spec, run_campaign, describe) -> int:
     trial, answers its halts and shows its progress. The spec decides the cells, so the run
     settings are not offered; Abort ends the trial and the campaign (resume it with --resume)."""
     from reconvla_ur5.control.operator import OperatorChannel
-    from reconvla_ur5.panel.server import Choices, Panel, RunSettings
+    from reconvla_ur5.panel.protocol import Choices, RunSettings
+    from reconvla_ur5.panel.server import Panel
 
     channel = OperatorChannel()
     starts = []

@@ -2,9 +2,9 @@
 
 The loop's thread calls :meth:`PanelFeed.on_record` / :meth:`PanelFeed.on_decision` (channel
 subscribers). Each only stores a reference (a ``deque.append`` and an attribute write, both
-atomic under the GIL): no lock, no copy, no I/O. The panel's own thread reads the snapshot
-at its own rate and does every conversion there, so a slow or absent browser cannot change
-the loop's timing.
+atomic under the GIL): no lock, no copy, no I/O. The panel's snapshot thread takes what is
+new at its own rate and the page process does every conversion (:func:`series`,
+:func:`candidate_paths`), so a slow or absent browser cannot change the loop's timing.
 """
 
 from __future__ import annotations
@@ -40,12 +40,13 @@ def _finite(x) -> float:
 class PanelFeed:
     """The latest records and decision of an :class:`OperatorChannel`, for a live view.
 
-    ``history`` steps are kept (600 = one minute at 10 Hz). ``version`` grows with every
-    record, ``decision_version`` with every decision, so a reader redraws only what changed."""
+    ``history`` steps are kept (600 = one minute at 10 Hz), each with its sequence number
+    (``version`` is the last one), so a reader takes exactly the records it has not seen;
+    ``decision_version`` grows with every decision."""
 
     def __init__(self, channel: OperatorChannel, history: int = 600):
         self.channel = channel
-        self.records: deque = deque(maxlen=history)
+        self.records: deque = deque(maxlen=history)  # (sequence number, record)
         self.decision: DecisionView | None = None
         self.version = 0
         self.decision_version = 0
@@ -53,7 +54,7 @@ class PanelFeed:
         channel.subscribe_decisions(self.on_decision)
 
     def on_record(self, record) -> None:
-        self.records.append(record)
+        self.records.append((self.version + 1, record))
         self.version += 1
 
     def on_decision(self, view: DecisionView) -> None:
@@ -61,39 +62,38 @@ class PanelFeed:
         self.decision_version += 1
 
     def clear(self) -> None:
-        """Forget the plotted history (a new run starts)."""
+        """Forget the kept history (a new run starts)."""
         self.records.clear()
-        self.version += 1
 
-    def latest(self):
-        """The last record, or ``None``."""
-        try:
-            return self.records[-1]
-        except IndexError:
-            return None
+    def since(self, version: int) -> tuple[list, int]:
+        """The kept records after sequence number ``version``, and the newest number."""
+        items = list(self.records)  # one C-level copy: safe against the loop's appends
+        return [r for n, r in items if n > version], (items[-1][0] if items else version)
 
-    def series(self) -> Series:
-        """Plot arrays from the kept records (computed on the reader's thread)."""
-        recs = [r for r in list(self.records) if r.robot_time_s is not None and math.isfinite(r.robot_time_s)]
-        t = np.array([r.robot_time_s for r in recs], dtype=float)
-        smd = np.array([_finite(r.smd) for r in recs], dtype=float)
-        thr = np.array([_finite(r.smd_threshold) for r in recs], dtype=float)
-        step = np.array([_finite(r.timings_ms.get("step")) for r in recs], dtype=float)
-        period = np.full(len(recs), math.nan)
-        if len(recs) > 1:
-            period[1:] = np.diff(t) * 1e3
-        cqr = [(r.robot_time_s, r.cqr_bounds, r.chosen_index) for r in recs if r.cqr_bounds]
-        ct, chosen, lo, hi = [], [], [], []
-        for t_s, bounds, index in cqr:
-            b = np.array([_finite(v) for v in bounds])
-            fin = b[np.isfinite(b)]
-            if not fin.size:
-                continue
-            ct.append(t_s)
-            chosen.append(b[index] if index is not None else math.nan)
-            lo.append(fin.min())
-            hi.append(fin.max())
-        return Series(t, smd, thr, np.array(ct), np.array(chosen), np.array(lo), np.array(hi), step, period)
+
+def series(records) -> Series:
+    """Plot arrays from step records (computed in the page process)."""
+    recs = [r for r in records if r.robot_time_s is not None and math.isfinite(r.robot_time_s)]
+    t = np.array([r.robot_time_s for r in recs], dtype=float)
+    smd = np.array([_finite(r.smd) for r in recs], dtype=float)
+    thr = np.array([_finite(r.smd_threshold) for r in recs], dtype=float)
+    step = np.array([_finite(r.timings_ms.get("step")) for r in recs], dtype=float)
+    period = np.full(len(recs), math.nan)
+    if len(recs) > 1:
+        period[1:] = np.diff(t) * 1e3
+    ct, chosen, lo, hi = [], [], [], []
+    for r in recs:
+        if not r.cqr_bounds:
+            continue
+        b = np.array([_finite(v) for v in r.cqr_bounds])
+        fin = b[np.isfinite(b)]
+        if not fin.size:
+            continue
+        ct.append(r.robot_time_s)
+        chosen.append(b[r.chosen_index] if r.chosen_index is not None else math.nan)
+        lo.append(fin.min())
+        hi.append(fin.max())
+    return Series(t, smd, thr, np.array(ct), np.array(chosen), np.array(lo), np.array(hi), step, period)
 
 
 def candidate_paths(view: DecisionView) -> np.ndarray:

@@ -96,27 +96,9 @@ def browser():
     with tempfile.TemporaryDirectory() as profile, sync_playwright() as pw:
         ctx = pw.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, args=CHROMIUM_ARGS,
                                                     headless=True, viewport={"width": 1280, "height": 860})
-        ctx.profile = profile
         ctx.set_default_timeout(60_000)  # no Playwright call may wait for ever on a starved renderer
         yield ctx
         ctx.close()
-
-
-def _renice(profile: str, niceness: int) -> int:
-    """Lower the priority of this module's chromium processes (found by their profile folder);
-    returns how many. Only for the timing test: on the 2-core test machine a software-WebGL
-    page competes for the same cores as the loop, which a deployment's browser does not."""
-    count = 0
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
-            continue
-        try:
-            if profile in (proc / "cmdline").read_bytes().decode(errors="replace"):
-                os.setpriority(os.PRIO_PROCESS, int(proc.name), niceness)
-                count += 1
-        except (OSError, PermissionError):
-            continue
-    return count
 
 
 @pytest.fixture
@@ -125,9 +107,3 @@ def artifacts(request, tmp_path):
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     print(f"\n[panel artifacts] {tmp_path} and {ARTIFACTS}", file=sys.stderr)
     return [tmp_path, ARTIFACTS]
-
-
-@pytest.fixture
-def renice_browser(browser):
-    """``renice_browser(niceness=19)``: :func:`_renice` for this module's browser."""
-    return lambda niceness=19: _renice(browser.profile, niceness)

@@ -14,7 +14,6 @@ so a locator's element can be replaced between Playwright's find and its scroll)
 from __future__ import annotations
 
 import json
-import statistics
 import time
 from pathlib import Path
 
@@ -25,7 +24,9 @@ from playwright.sync_api import expect
 from reconvla_ur5.control import records as rec
 from reconvla_ur5.control.operator import OperatorChannel
 from reconvla_ur5.control.run import run_episodes
-from reconvla_ur5.panel.server import CHOSEN_RGB, Choices, Panel, RunSettings
+from reconvla_ur5.panel.page import CHOSEN_RGB
+from reconvla_ur5.panel.protocol import Choices, RunSettings
+from reconvla_ur5.panel.server import Panel
 
 TOKEN = "operator-token-123"
 TIMEOUT_MS = 60_000
@@ -66,10 +67,6 @@ class Served:
                                      f"{len(self.records)} steps, last event {last and last.event}: "
                                      f"{last and last.detail}, run error {self.panel.run_error})")
             time.sleep(0.02)
-
-    def feed_tcp(self):
-        """The TCP position (m, base frame) of the last step that reported one."""
-        return next(r.reported["tcp_pose_base"][:3] for r, _, _ in reversed(self.records) if r.reported)
 
     def events(self, event):
         return [r for r, _, _ in self.records if r.event == event]
@@ -120,6 +117,15 @@ def field(page, label: str):
     return page.locator(f"xpath=//*[normalize-space(text())='{label}']/following::input[1]")
 
 
+def open_view(page) -> None:
+    """Expand the View folder (closed by default) and bring it into view."""
+    button = page.get_by_role("button", name="Close-up on the TCP", exact=True)
+    if not button.is_visible():
+        page.get_by_text("View", exact=True).click()
+    button.wait_for(timeout=TIMEOUT_MS)
+    button.scroll_into_view_if_needed()
+
+
 def scroll_to(page, selector: str) -> None:
     """Scroll ``selector`` into view in one DOM call (see the module docstring)."""
     assert page.evaluate("s => { const e = document.querySelector(s); if (e) e.scrollIntoView(); return !!e; }",
@@ -163,10 +169,9 @@ def test_page_shows_robot_candidates_plots_and_cameras(browser, serve, cell, art
     page.get_by_role("button", name="Start", exact=True).click()
     s.wait(lambda: len(s.records) >= 12, what="12 steps")
     scroll_to(page, "#reconvla-status")  # Start scrolled the side panel down to the Run folder
-    tcp = np.asarray(s.feed_tcp())
-    for client in s.panel.server.get_clients().values():  # closer: the candidates are a few cm long
-        client.camera.look_at = tcp + [0.02, 0.0, 0.0]
-        client.camera.position = tcp + [0.35, -0.3, 0.2]
+    open_view(page)
+    page.get_by_role("button", name="Close-up on the TCP", exact=True).click()  # the candidates are a few cm long
+    scroll_to(page, "#reconvla-status")
     status = page.locator("#reconvla-status").bounding_box()
     view = {"x": 0, "y": 0, "width": status["x"] - 20, "height": page.viewport_size["height"]}  # left of the panel
     plots = page.locator(".uplot")
@@ -187,9 +192,10 @@ def test_page_shows_robot_candidates_plots_and_cameras(browser, serve, cell, art
     for folder in artifacts:
         (folder / "panel-during-trial.png").write_bytes(shot)
     assert all(with_robot[k] > n for k, n in least.items()), with_robot
-    s.panel.urdf.show_visual = False
+    open_view(page)
+    field(page, "Show robot").click()
+    scroll_to(page, "#reconvla-status")
     _, without_robot = eventually(page, drawn, lambda d: d["robot"] + 2000 < with_robot["robot"])
-    s.panel.urdf.show_visual = True
     assert with_robot["robot"] > without_robot["robot"] + 2000, (with_robot, without_robot)
     widths = page.locator("img").evaluate_all("els => els.map(e => e.naturalWidth)")
     assert 256 in widths  # scene | wrist side by side, 128 px each
@@ -297,53 +303,47 @@ def test_controls_without_the_token_are_refused(browser, serve, still_cell):
     page.close()
 
 
-@pytest.mark.slow  # fails under CPU contention: the in-process panel costs the loop 7-13 % (docs/operator-guide.md)
-def test_decision_period_is_the_same_with_and_without_a_browser(browser, serve, still_cell, renice_browser):
-    """The loop's time per decision with a page connected stays within 5 % of it without one.
+@pytest.mark.slow  # on these 2-core machines the ratio ranged 1.00-1.14 (docs/operator-guide.md)
+def test_decision_period_is_the_same_with_and_without_a_browser(browser, serve, still_cell):
+    """The loop's decision period with a page connected is not longer than 5 % over its
+    period without one.
 
-    Measured as the loop thread's own CPU time per step (``time.thread_time`` between
-    consecutive step records), medians over alternating blocks without / with the page
-    connected (ABABABAB, so drift of the machine's load cancels; "without" = the same tab on
-    about:blank, so the server has no client). CPU time rather than wall time: on this shared
-    2-core machine other jobs move wall time by far more than 5 % from one second to the next,
-    while the loop's CPU time only grows if the panel makes the loop itself do work (the
-    feed's callbacks store a reference; everything else runs on the panel's and viser's
-    threads). Wall-clock medians are printed for the record; the sim clock's period is exactly
-    0.1 s by construction and would prove nothing. The test's chromium (software WebGL, on
-    the same two cores) runs at the lowest priority and a small viewport: an operator's
-    browser runs on another machine, and what is measured here is what the panel's server
-    side costs the loop."""
-    assert renice_browser() > 0
-    s = serve(max_steps=100_000, cfg=still_cell)
-    s.panel.start_run_now(RunSettings(k=4, episodes=100))  # an episode that ends (protective stop) is followed by another
-    s.wait(lambda: len(s.records) >= 10, what="warm-up")
+    The same deterministic episode (sim clock, fixed seed: identical actions, contacts and
+    frames every time; checked) runs twelve times, without / with the page connected in the
+    order ABBA ABBA ABBA (drift of the machine's load cancels); "without" = the same tab on
+    about:blank, so the page has no client. Step i of every run does the same work, so each
+    step's wall-clock time is taken as the median over the runs of a phase, and the median
+    of the step-by-step ratios is the comparison. One-sided, because what must not happen is
+    a slower loop (the loop thread's CPU time per step, printed beside it, often measured
+    lower with the page connected). The sim clock's period is exactly 0.1 s by construction
+    and would prove nothing."""
+    s = serve(max_steps=40, cfg=still_cell)
     page = browser.new_page()
     page.set_viewport_size({"width": 640, "height": 480})
-    blocks = {"without": [], "with": []}
-    walls = {"without": [], "with": []}
-    per_block = 25
-    for phase in ("without", "with") * 4:
-        if phase == "with":
+    runs = {"without": [], "with": []}
+    for phase in ("without", "with", "with", "without") * 3:
+        if phase == "with" and s.panel.client_count == 0:
             connect(page, s)
-        else:
+        elif phase == "without" and s.panel.client_count:
             page.goto("about:blank")
             s.wait(lambda: s.panel.client_count == 0, what="the browser's disconnection")
-        time.sleep(0.5)
-        start = len(s.records)
-        s.wait(lambda: len(s.records) >= start + per_block + 1, timeout_s=120, what=f"{phase} block")
-        block = s.records[start:start + per_block + 1]
-        pairs = [(a, b) for a, b in zip(block, block[1:]) if b[0].step == a[0].step + 1]  # not across episodes
-        blocks[phase] += [b[2] - a[2] for a, b in pairs]
-        walls[phase] += [b[1] - a[1] for a, b in pairs]
+        first = len(s.records)
+        s.panel.start_run_now(RunSettings(k=4, episodes=1, seed=3))
+        assert s.panel.wait_for_run(120), "the episode did not end"
+        run = s.records[first:]
         assert s.panel.client_count == (phase == "with")
+        runs[phase].append(([r.action for r, _, _ in run], np.diff([c for _, _, c in run]),
+                            np.diff([w for _, w, _ in run])))
     page.close()
-    cpu = {k: statistics.median(v) for k, v in blocks.items()}
-    wall = {k: statistics.median(v) for k, v in walls.items()}
-    print(f"\nloop CPU per step: {cpu['without'] * 1e3:.2f} ms without a page, {cpu['with'] * 1e3:.2f} ms with "
-          f"(ratio {cpu['with'] / cpu['without']:.3f}); wall: {wall['without'] * 1e3:.1f} ms / "
-          f"{wall['with'] * 1e3:.1f} ms (ratio {wall['with'] / wall['without']:.3f})")
-    assert abs(cpu["with"] / cpu["without"] - 1.0) <= 0.05
-    assert s.channel.status == "running"
+    actions = [a for phase in runs.values() for a, _, _ in phase]
+    assert all(a == actions[0] for a in actions) and len(actions[0]) == 40, "the episodes differ: nothing to pair"
+    cpu = {k: np.median([c for _, c, _ in v], axis=0) for k, v in runs.items()}  # per step, over the 6 runs
+    wall = {k: np.median([w for _, _, w in v], axis=0) for k, v in runs.items()}
+    ratio, wall_ratio = np.median(cpu["with"] / cpu["without"]), np.median(wall["with"] / wall["without"])
+    print(f"\nloop CPU per step: {np.median(cpu['without']) * 1e3:.2f} ms without a page, "
+          f"{np.median(cpu['with']) * 1e3:.2f} ms with (per-step ratio {ratio:.3f}); wall: "
+          f"{np.median(wall['without']) * 1e3:.1f} ms / {np.median(wall['with']) * 1e3:.1f} ms (ratio {wall_ratio:.3f})")
+    assert wall_ratio <= 1.05
 
 
 def test_campaign_panel_shows_progress_and_runs_the_spec(browser, tmp_path):

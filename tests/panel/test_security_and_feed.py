@@ -1,13 +1,13 @@
-"""The panel's bind rules, the CLI's refusal before binding, and the feed's arithmetic."""
+"""The panel's bind rules, the CLI's refusal before binding, the feed's hand-over and arithmetic."""
 
 import numpy as np
 import pytest
 
 from reconvla_ur5.control.operator import DecisionView, OperatorChannel
 from reconvla_ur5.control.records import StepRecord
-from reconvla_ur5.panel.feed import PanelFeed, candidate_paths
+from reconvla_ur5.panel.feed import PanelFeed, candidate_paths, series
+from reconvla_ur5.panel.page import bound_colours
 from reconvla_ur5.panel.security import is_loopback, require_token_for, token_matches
-from reconvla_ur5.panel.server import bound_colours
 
 
 def test_loopback_addresses():
@@ -31,14 +31,13 @@ def test_a_non_loopback_bind_needs_a_token_and_forces_it():
 
 
 def test_run_panel_off_loopback_without_token_is_refused_before_anything_binds(monkeypatch, capsys):
-    import viser
-
     from reconvla_ur5.control import run
+    from reconvla_ur5.panel.server import Panel
 
-    def no_bind(*a, **k):
-        raise AssertionError("a viser server was created")
+    def no_page(*a, **k):
+        raise AssertionError("the page process was started")
 
-    monkeypatch.setattr(viser, "ViserServer", no_bind)
+    monkeypatch.setattr(Panel, "start", no_page)
     code = run.main(["--panel", "--panel-host", "192.0.2.1", "--quiet"])
     err = capsys.readouterr().err
     assert code == 2 and "needs an operator token" in err and len(err.strip().splitlines()) == 1
@@ -64,14 +63,20 @@ def test_bound_colours_run_green_to_red_and_grey_for_missing():
     np.testing.assert_array_equal(bound_colours(None, 2), [[150, 150, 150]] * 2)
 
 
-def test_feed_series_from_records():
+def test_feed_hands_over_each_record_once_and_series_from_records():
     ch = OperatorChannel()
     feed = PanelFeed(ch, history=3)
     for i in range(4):
         r = StepRecord(step=i, robot_time_s=0.1 * i, mode="cqr", smd=1.0 + i, smd_threshold=4.0,
                        cqr_bounds=[0.3, 0.1 * (i + 1), float("nan")], chosen_index=1, timings_ms={"step": 20.0})
         ch.publish(r)
-    s = feed.series()
+        if i == 1:
+            first, seen = feed.since(0)
+            assert [r.step for r in first] == [0, 1] and seen == 2
+    rest, seen = feed.since(seen)
+    assert [r.step for r in rest] == [2, 3] and seen == 4 and feed.since(seen) == ([], 4)
+    recs, _ = feed.since(0)
+    s = series(recs)
     np.testing.assert_allclose(s.t_s, [0.1, 0.2, 0.3])        # history keeps the last 3
     np.testing.assert_allclose(s.smd, [2, 3, 4])
     np.testing.assert_allclose(s.period_ms[1:], [100, 100])
