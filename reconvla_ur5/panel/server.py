@@ -60,7 +60,7 @@ class Panel:
         self.require_token = require_token_for(host, token, require_token)  # refuses before binding
         if not update_hz > 0:
             raise ValueError(f"panel update_hz: expected a positive rate, got {update_hz!r}")
-        self.channel, self.settings, self.host = channel, settings, host
+        self.channel, self.host = channel, host
         self.choices = choices or Choices((settings.task,), (settings.condition,))
         self.options = p.PageOptions(host=host, port=port, token=token, require_token=self.require_token,
                                      settings=settings, choices=self.choices, run_controls=run_controls,
@@ -147,7 +147,6 @@ class Panel:
             raise RuntimeError("this panel cannot start runs")
         if self._worker is not None and self._worker.is_alive():
             raise RuntimeError("a run is in progress; abort it first")
-        self.settings = settings
         self.channel.run_aborted = False
         self.run_error = None
         self.feed.clear()
