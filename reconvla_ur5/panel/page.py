@@ -194,7 +194,7 @@ class Page:
     def send(self, client, action: str, controls: _ClientControls) -> None:
         """Send an operator action to the robot process if this client may control;
         otherwise refuse it here, visibly (the robot process logs the refusal)."""
-        if self.options.require_token and not token_matches(controls.token.value, self.options.token):
+        if not self._may_control(controls):
             why = "this panel needs the operator token for controls; enter it in Token"
             self._report(p.REFUSED, {"action": action, "why": why}, client.client_id)
             client.add_notification(f"Refused: {action}", why, color="red", auto_close_seconds=8.0)
@@ -210,6 +210,9 @@ class Page:
                        "note": controls.note.value}
         self._report(action, payload, client.client_id)
 
+    def _may_control(self, controls: _ClientControls) -> bool:
+        return not self.options.require_token or token_matches(controls.token.value, self.options.token)
+
     def _confirm_resume(self, client) -> None:
         with client.gui.add_modal("Resume after halt?") as modal:
             client.gui.add_markdown(f"The arm was stopped: **{self._snap.halt_reason}**.\n\n"
@@ -220,24 +223,22 @@ class Page:
         def do_confirm(event):
             modal.close()
             controls = self._clients.get(event.client.client_id)
-            if controls is not None and not (self.options.require_token
-                                             and not token_matches(controls.token.value, self.options.token)):
+            if controls is not None and self._may_control(controls):
                 self._report(p.RESUME, {"confirmed": True}, event.client.client_id)
 
         confirm.on_click(do_confirm)
         cancel.on_click(lambda _: modal.close())
 
     def close_up(self, client) -> None:
-        tcp = self._latest_tcp()
-        if tcp is not None:
+        r = self._latest_reported()
+        if r is not None:
+            tcp = np.asarray(r.reported["tcp_pose_base"][:3], dtype=float)
             client.camera.look_at = tcp + CLOSE_UP[0]
             client.camera.position = tcp + CLOSE_UP[1]
 
-    def _latest_tcp(self) -> np.ndarray | None:
-        for r in reversed(self._records):
-            if r.reported:
-                return np.asarray(r.reported["tcp_pose_base"][:3], dtype=float)
-        return None
+    def _latest_reported(self):
+        """The last step record with what the robot reported, or ``None``."""
+        return next((r for r in reversed(self._records) if r.reported), None)
 
     # ------------------------------------------------------------------ building
     def _build_scene(self) -> None:
@@ -328,7 +329,7 @@ class Page:
                 controls.client.add_notification(title, text, color=colour, auto_close_seconds=8.0)
 
     def _draw_robot(self) -> None:
-        r = next((r for r in reversed(self._records) if r.reported), None)
+        r = self._latest_reported()
         if r is None:
             return
         self.urdf.update_cfg(np.asarray(r.reported["q"], dtype=float))

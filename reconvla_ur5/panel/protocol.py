@@ -41,7 +41,7 @@ class Choices:
 
 @dataclass(frozen=True)
 class PageOptions:
-    """How the page process serves: bind, token, which controls, title, update rate."""
+    """How the page process serves: bind, token, which controls, title."""
 
     host: str
     port: int
@@ -51,7 +51,6 @@ class PageOptions:
     choices: Choices
     run_controls: bool
     title: str
-    update_hz: float
 
 
 @dataclass(frozen=True)
@@ -91,7 +90,6 @@ class Snapshot:
     twin_id: int | None = None
     twin: tuple[TwinGeom, ...] | None = None
     objects: dict = field(default_factory=dict)
-    label_trials: bool = False
     replies: list = field(default_factory=list)
 
 

@@ -64,8 +64,8 @@ class Panel:
         self.choices = choices or Choices((settings.task,), (settings.condition,))
         self.options = p.PageOptions(host=host, port=port, token=token, require_token=self.require_token,
                                      settings=settings, choices=self.choices, run_controls=run_controls,
-                                     title=title, update_hz=update_hz)
-        self.start_run, self.label_trials = start_run, label_trials
+                                     title=title)
+        self.start_run, self.label_trials, self.update_hz = start_run, label_trials, update_hz
         channel.label_trials = label_trials
         self.feed = PanelFeed(channel)
         self.refusals: list[tuple[str, str]] = []
@@ -259,7 +259,7 @@ class Panel:
 
     # ------------------------------------------------------------------ snapshots
     def _send_loop(self) -> None:
-        period_s = 1.0 / self.options.update_hz
+        period_s = 1.0 / self.update_hz
         while not self._stop.wait(period_s):
             try:
                 snap = self._snapshot()
@@ -274,8 +274,7 @@ class Panel:
     def _snapshot(self) -> p.Snapshot:
         ch, trial = self.channel, self.channel.trial or {}
         records, self._sent["version"] = self.feed.since(self._sent["version"])
-        snap = p.Snapshot(records=records, loop=ch.status, halt_reason=ch.halt_reason, run_error=self.run_error,
-                          label_trials=self.label_trials)
+        snap = p.Snapshot(records=records, loop=ch.status, halt_reason=ch.halt_reason, run_error=self.run_error)
         snap.cleared, self._cleared = self._cleared, False
         now = time.monotonic()
         if (self.feed.decision_version != self._sent["decision"]
