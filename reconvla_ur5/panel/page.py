@@ -49,7 +49,7 @@ OBJECT_MOVE_M, OBJECT_TURN = 5e-4, 2e-3  # smallest object move (m, quaternion c
 CAMERAS = ("scene", "wrist")
 BASE_LINK_WXYZ = (0.0, 0.0, 0.0, 1.0)  # URDF base_link is UR's Base turned by π about z (sim/constants.py)
 HISTORY = 600  # plotted steps (one minute at 10 Hz)
-CLOSE_UP = (np.array([0.02, 0.0, 0.0]), np.array([0.35, -0.3, 0.2]))  # look-at and eye offsets from the TCP (m)
+CLOSE_UP = (np.array([0.04, 0.0, 0.0]), np.array([0.06, -0.32, 0.1]))  # look-at and eye offsets from the TCP (m): from the side
 
 
 def run_page(options: p.PageOptions, snapshots, commands) -> None:
@@ -128,7 +128,8 @@ class _ClientControls:
             self.note = gui.add_text("Note", initial_value="")
             self.save_label = gui.add_button("Save label")
         with page._view_tab:
-            self.close_up = gui.add_button("Close-up on the TCP", hint="move this browser's camera to the candidates")
+            self.follow = gui.add_checkbox("Follow the TCP", initial_value=False,
+                                           hint="keep this browser's camera close to the TCP and the candidates")
             self.show_robot = gui.add_checkbox("Show robot", initial_value=True, hint="the UR5's meshes (all browsers)")
 
         def send(action):
@@ -138,8 +139,8 @@ class _ClientControls:
                                (self.resume, p.RESUME), (self.abort, p.ABORT), (self.unlock, p.UNLOCK),
                                (self.save_label, p.LABEL)):
             button.on_click(send(action))
-        self.close_up.on_click(lambda e: page.close_up(e.client))
         self.show_robot.on_update(lambda e: setattr(page.urdf, "show_visual", bool(self.show_robot.value)))
+        self.follow.on_update(lambda e: page.follow(self))
 
     def settings(self) -> p.RunSettings:
         return p.RunSettings(task=self.task.value, condition=self.condition.value, mode=self.mode.value,
@@ -160,6 +161,7 @@ class Page:
         self._twin_id = None
         self._twin_root = None
         self._object_nodes: dict = {}
+        self._tcp_position: np.ndarray | None = None  # of the last step that reported one
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Page":
@@ -213,6 +215,12 @@ class Page:
     def _may_control(self, controls: _ClientControls) -> bool:
         return not self.options.require_token or token_matches(controls.token.value, self.options.token)
 
+    def follow(self, controls: _ClientControls) -> None:
+        """Move a following browser's camera close to the TCP (the candidates are a few cm long)."""
+        if controls.follow.value and self._tcp_position is not None:
+            controls.client.camera.look_at = self._tcp_position + CLOSE_UP[0]
+            controls.client.camera.position = self._tcp_position + CLOSE_UP[1]
+
     def _confirm_resume(self, client) -> None:
         with client.gui.add_modal("Resume after halt?") as modal:
             client.gui.add_markdown(f"The arm was stopped: **{self._snap.halt_reason}**.\n\n"
@@ -229,16 +237,6 @@ class Page:
         confirm.on_click(do_confirm)
         cancel.on_click(lambda _: modal.close())
 
-    def close_up(self, client) -> None:
-        r = self._latest_reported()
-        if r is not None:
-            tcp = np.asarray(r.reported["tcp_pose_base"][:3], dtype=float)
-            client.camera.look_at = tcp + CLOSE_UP[0]
-            client.camera.position = tcp + CLOSE_UP[1]
-
-    def _latest_reported(self):
-        """The last step record with what the robot reported, or ``None``."""
-        return next((r for r in reversed(self._records) if r.reported), None)
 
     # ------------------------------------------------------------------ building
     def _build_scene(self) -> None:
@@ -329,12 +327,15 @@ class Page:
                 controls.client.add_notification(title, text, color=colour, auto_close_seconds=8.0)
 
     def _draw_robot(self) -> None:
-        r = self._latest_reported()
+        r = next((r for r in reversed(self._records) if r.reported), None)
         if r is None:
             return
         self.urdf.update_cfg(np.asarray(r.reported["q"], dtype=float))
         pose = np.asarray(r.reported["tcp_pose_base"], dtype=float)
         self.tcp.position, self.tcp.wxyz = pose[:3], _wxyz(pose[3:])
+        self._tcp_position = pose[:3]
+        for controls in list(self._clients.values()):
+            self.follow(controls)
 
     def _draw_decision(self, view) -> None:
         paths = candidate_paths(view)  # (K, H+1, 3)

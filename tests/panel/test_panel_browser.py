@@ -119,11 +119,11 @@ def field(page, label: str):
 
 def open_view(page) -> None:
     """Expand the View folder (closed by default) and bring it into view."""
-    button = page.get_by_role("button", name="Close-up on the TCP", exact=True)
-    if not button.is_visible():
+    box = field(page, "Show robot")
+    if not box.is_visible():
         page.get_by_text("View", exact=True).click()
-    button.wait_for(timeout=TIMEOUT_MS)
-    button.scroll_into_view_if_needed()
+    box.wait_for(timeout=TIMEOUT_MS)
+    box.scroll_into_view_if_needed()
 
 
 def scroll_to(page, selector: str) -> None:
@@ -169,34 +169,45 @@ def test_page_shows_robot_candidates_plots_and_cameras(browser, serve, cell, art
     page.get_by_role("button", name="Start", exact=True).click()
     s.wait(lambda: len(s.records) >= 12, what="12 steps")
     scroll_to(page, "#reconvla-status")  # Start scrolled the side panel down to the Run folder
-    open_view(page)
-    page.get_by_role("button", name="Close-up on the TCP", exact=True).click()  # the candidates are a few cm long
-    scroll_to(page, "#reconvla-status")
-    status = page.locator("#reconvla-status").bounding_box()
-    view = {"x": 0, "y": 0, "width": status["x"] - 20, "height": page.viewport_size["height"]}  # left of the panel
     plots = page.locator(".uplot")
     assert plots.count() == 3
-    smd_box, cqr_box = (plots.nth(i).locator("canvas").first.bounding_box() for i in (0, 1))
+    where = {}
+
+    def locate():  # after each scroll: the side panel's blocks change height as the run goes on
+        status = page.locator("#reconvla-status").bounding_box()
+        where["view"] = {"x": 0, "y": 0, "width": status["x"] - 20, "height": page.viewport_size["height"]}
+        where["smd"], where["cqr"] = (plots.nth(i).locator("canvas").first.bounding_box() for i in (0, 1))
+
+    locate()
     grey = (155, 160, 165)  # the UR5's DAE visuals: light grey links, blue-grey joint caps
 
     def drawn(rgb):  # what the page shows once the camera move and a few panel updates reach it
-        smd_plot, cqr_plot = crop(rgb, smd_box), crop(rgb, cqr_box)
-        return {"chosen candidate": coloured_pixels(crop(rgb, view), CHOSEN_RGB, tol=30),  # its polyline
-                "robot": coloured_pixels(crop(rgb, view), grey),
+        smd_plot, cqr_plot, view = crop(rgb, where["smd"]), crop(rgb, where["cqr"]), crop(rgb, where["view"])
+        return {"chosen candidate": coloured_pixels(view, CHOSEN_RGB, tol=30),  # its polyline
+                "robot": coloured_pixels(view, grey),
                 "SMD line": coloured_pixels(smd_plot, (0x1c, 0x7e, 0xd6), tol=30),
                 "SMD threshold": coloured_pixels(smd_plot, (0xe0, 0x31, 0x31), tol=30),  # thin, dashed
                 "chosen CQR bound": coloured_pixels(cqr_plot, (0x1c, 0x7e, 0xd6), tol=30)}
 
-    least = {"chosen candidate": 30, "SMD line": 100, "SMD threshold": 10, "chosen CQR bound": 50}
-    shot, with_robot = eventually(page, drawn, lambda d: all(d[k] > n for k, n in least.items()))
-    for folder in artifacts:
-        (folder / "panel-during-trial.png").write_bytes(shot)
-    assert all(with_robot[k] > n for k, n in least.items()), with_robot
-    open_view(page)
-    field(page, "Show robot").click()
-    scroll_to(page, "#reconvla-status")
+    def toggle(label):  # a View checkbox, then back to where the checks look
+        open_view(page)
+        field(page, label).click()
+        scroll_to(page, "#reconvla-status")
+        locate()
+
+    # the robot at the initial camera, where it fills much of the view: shown, then hidden
+    _, with_robot = eventually(page, drawn, lambda d: d["robot"] > 2000)
+    toggle("Show robot")
     _, without_robot = eventually(page, drawn, lambda d: d["robot"] + 2000 < with_robot["robot"])
     assert with_robot["robot"] > without_robot["robot"] + 2000, (with_robot, without_robot)
+    toggle("Show robot")
+    # candidates and plots, the camera following the TCP (the candidates are a few cm long)
+    toggle("Follow the TCP")
+    least = {"chosen candidate": 30, "SMD line": 100, "SMD threshold": 10, "chosen CQR bound": 50}
+    shot, shown = eventually(page, drawn, lambda d: all(d[k] > n for k, n in least.items()))
+    for folder in artifacts:
+        (folder / "panel-during-trial.png").write_bytes(shot)
+    assert all(shown[k] > n for k, n in least.items()), shown
     widths = page.locator("img").evaluate_all("els => els.map(e => e.naturalWidth)")
     assert 256 in widths  # scene | wrist side by side, 128 px each
     assert "zone" in page.locator("#reconvla-status").inner_text()
