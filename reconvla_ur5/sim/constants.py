@@ -63,6 +63,9 @@ WRIST_CAMERA_FOVY_DEG = 75.0
 LIGHT_DIR = (0.3, 0.25, -1.0)            # directional key light, base frame
 LIGHT_DIFFUSE = (0.7, 0.7, 0.7)
 SHADOW_SIZE = 1024                       # the default 4096 dominates render time (DESIGN.md)
+# The policy's frames have no shadows: the arm's shadow covered the objects in the wrist view
+# (docs/sim-policy.md, "Frames"), and the shadow map cost 80 % of the render time.
+CAST_SHADOWS = False
 
 # --- safety (protective stops) ---------------------------------------------------------
 # TCP safety box (base frame, metres): a protective stop when the TCP leaves it. z_min lies

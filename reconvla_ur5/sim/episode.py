@@ -71,8 +71,10 @@ class TaskEnv:
         self.task: Task | None = None
 
     # ------------------------------------------------------------------ episode set-up
-    def reset(self, task: str | Task, condition: str, seed: int, render: bool = True) -> EnvObservation:
-        """A fresh scene: the task's seeded layout, the condition's seeded draw, arm at home."""
+    def reset(self, task: str | Task, condition: str, seed: int, render: bool = True,
+              q0=None) -> EnvObservation:
+        """A fresh scene: the task's seeded layout, the condition's seeded draw, the arm at
+        rest at ``q0`` (default: home)."""
         from reconvla_ur5.sim.twin import Twin
 
         self.close()
@@ -85,7 +87,8 @@ class TaskEnv:
         objects += cond.distractor_specs(self.draw)
         cfg = self.config
         self.twin = Twin(objects=objects, options=cond.scene_options(self.draw, self.options),
-                         clock="sim", control_rate_hz=cfg.servo.rate_hz)
+                         clock="sim", control_rate_hz=cfg.servo.rate_hz,
+                         **({} if q0 is None else {"q0": q0}))
         kin = Kinematics(tool_frame=cfg.kinematics.tool_frame, base_frame=cfg.kinematics.base_frame,
                          tool_offset=cfg.kinematics.tcp_offset)
         self.arm = Arm(self.twin, SafetyLayer(cfg.safety, kin), cfg.servo)

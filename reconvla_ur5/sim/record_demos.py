@@ -10,6 +10,15 @@ is reproducible from its command line. Each decision records both camera frames,
 state and the 7-D action the expert sent (``episode.TaskEnv``: the control loop's path);
 frames are 128x128 RGB at fps = 10.
 
+Noise injection (DART, Laskey et al. 2017), off unless asked for: with ``--noise-pos-m`` /
+``--noise-yaw-rad`` the *executed* action is the expert's plus a seeded, bounded,
+temporally correlated offset of the target (position and yaw; the grip command untouched),
+while the *recorded* action stays the expert's own — computed from the state actually
+reached, so it is the correction back to the expert's path. Each episode draws its noise
+level uniformly between 0 and the given standard deviations, so a set spans clean to noisy
+executions; ``--start-jitter-rad`` starts each episode from a perturbed arm pose. The
+episode's seed, level and start pose are in ``summary.json``.
+
 Failures are **not** written to the dataset: an episode enters it only when the expert
 finished and the task's success predicate holds, so the training set holds successes only.
 Every episode, recorded or not, is listed in ``summary.json`` with its verdict and reason
@@ -25,13 +34,18 @@ after every episode to show progress.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shutil
 import sys
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the first mujoco import
+
+import numpy as np  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
 
 from reconvla_ur5.files import write_json_atomic  # noqa: E402
 from reconvla_ur5.policy.dataset import scheduling_kept  # noqa: E402
@@ -40,7 +54,8 @@ from reconvla_ur5.robot.state import ACTION_DIM, STATE_DIM, action_from_target  
 from reconvla_ur5.sim.conditions import condition_names, load_condition  # noqa: E402
 from reconvla_ur5.sim.episode import CAMERAS, TaskEnv  # noqa: E402
 from reconvla_ur5.sim.expert import ScriptedExpert  # noqa: E402
-from reconvla_ur5.sim.tasks import Task, demonstrated_task_names, load_task, task_names  # noqa: E402
+from reconvla_ur5.sim.constants import HOME_Q_RAD  # noqa: E402
+from reconvla_ur5.sim.tasks import Task, demonstrated_task_names, load_task, rng_for, task_names  # noqa: E402
 
 FPS = 10
 ROBOT_TYPE = "ur5"
@@ -59,10 +74,88 @@ def dataset_features(image_size=(128, 128)) -> dict:
     }
 
 
-def run_expert_episode(env: TaskEnv, task: Task, condition: str, seed: int, render: bool = True) -> dict:
+@dataclass(frozen=True)
+class ExecutionNoise:
+    """DART-style noise on what the expert's episode executes (SI units).
+
+    The offset of the executed target follows an AR(1) process with coefficient
+    ``correlation`` and stationary standard deviation ``level · pos_std_m`` (x, y;
+    ``z_fraction`` of it along z, where the table and the object tops are close) and
+    ``level · yaw_std_rad`` about the vertical, clipped to ``pos_max_m`` (norm) and
+    ``yaw_max_rad``; ``level`` is drawn per episode from U[0, 1]. ``start_jitter_rad``
+    perturbs the start pose: base, shoulder, elbow and wrist 3 by up to that much each,
+    wrist 1 by minus the shoulder's and elbow's sum, so the tool still points down.
+    """
+
+    pos_std_m: float = 0.0
+    yaw_std_rad: float = 0.0
+    correlation: float = 0.7
+    z_fraction: float = 0.5
+    pos_max_m: float = 0.015
+    yaw_max_rad: float = 0.25
+    start_jitter_rad: float = 0.0
+
+    def __post_init__(self):
+        for name, value in asdict(self).items():
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"noise {name}: expected a finite number >= 0, got {value!r}")
+        if self.correlation >= 1:
+            raise ValueError(f"noise correlation: expected a number in [0, 1), got {self.correlation!r}")
+        if self.pos_std_m > 0.02 or self.yaw_std_rad > 0.3 or self.start_jitter_rad > 0.3:
+            raise ValueError("noise: at most 0.02 m, 0.3 rad and a 0.3 rad start jitter "
+                             f"(beyond that the executions leave the tasks), got {self}")
+
+    @property
+    def active(self) -> bool:
+        return self.pos_std_m > 0 or self.yaw_std_rad > 0
+
+
+class NoiseProcess:
+    """One episode's offsets; :meth:`perturb` turns the expert's action into the executed one."""
+
+    def __init__(self, noise: ExecutionNoise, rng: np.random.Generator):
+        self.noise, self.rng = noise, rng
+        self.level = float(rng.uniform(0.0, 1.0)) if noise.active else 0.0
+        self.offset = np.zeros(4)   # dx, dy, dz, dyaw of the executed target
+
+    def perturb(self, action: np.ndarray) -> np.ndarray:
+        n, rho = self.noise, self.noise.correlation
+        if self.level == 0.0:
+            return action
+        std = self.level * np.array([n.pos_std_m, n.pos_std_m, n.z_fraction * n.pos_std_m, n.yaw_std_rad])
+        self.offset = rho * self.offset + math.sqrt(1 - rho * rho) * std * self.rng.standard_normal(4)
+        norm = float(np.linalg.norm(self.offset[:3]))
+        if norm > n.pos_max_m:
+            self.offset[:3] *= n.pos_max_m / norm
+        self.offset[3] = float(np.clip(self.offset[3], -n.yaw_max_rad, n.yaw_max_rad))
+        executed = np.array(action, dtype=np.float32)
+        executed[:3] += self.offset[:3]
+        # The target's rotation turned about the base's z: R' = Rz(δ) · R_target.
+        turn = Rotation.from_rotvec([0.0, 0.0, self.offset[3]]) * Rotation.from_rotvec(action[3:6])
+        executed[3:6] = turn.as_rotvec()
+        return executed
+
+
+def start_pose(noise: ExecutionNoise, rng: np.random.Generator) -> np.ndarray:
+    """The arm's joints at the start: home, or home perturbed (``ExecutionNoise.start_jitter_rad``)."""
+    q = np.array(HOME_Q_RAD, dtype=float)
+    if noise.start_jitter_rad > 0:
+        d = rng.uniform(-noise.start_jitter_rad, noise.start_jitter_rad, 4)
+        q[[0, 1, 2, 5]] += d
+        q[3] -= d[1] + d[2]   # shoulder, elbow and wrist 1 axes are parallel: keep their sum
+    return q
+
+
+def run_expert_episode(env: TaskEnv, task: Task, condition: str, seed: int, render: bool = True,
+                       noise: ExecutionNoise = ExecutionNoise()) -> dict:
     """One expert episode. Returns ``frames`` (list of dicts for ``add_frame``, without
-    ``task``) and the verdict: ``success``, ``reason``, ``steps``, ``protective_stop``, ..."""
-    obs = env.reset(task, condition, seed, render=render)
+    ``task``) and the verdict: ``success``, ``reason``, ``steps``, ``protective_stop``, ...;
+    with ``noise``, the executed actions are perturbed (the recorded ones are the expert's)
+    and ``noise`` in the result says how."""
+    rng = rng_for(seed, "noise", task.name)
+    q0 = start_pose(noise, rng)
+    process = NoiseProcess(noise, rng)
+    obs = env.reset(task, condition, seed, render=render, q0=q0)
     expert = ScriptedExpert(task)
     expert.reset(env.privileged_state(obs.robot))
     frames, fault, clamped = [], None, 0
@@ -73,7 +166,7 @@ def run_expert_episode(env: TaskEnv, task: Task, condition: str, seed: int, rend
         frame.update({f"observation.images.{c}": img for c, img in obs.images.items()})
         frames.append(frame)
         try:
-            obs = env.step(action, obs.robot, render=render)
+            obs = env.step(process.perturb(action), obs.robot, render=render)
         except RobotFault as err:
             fault = err
             break
@@ -91,7 +184,9 @@ def run_expert_episode(env: TaskEnv, task: Task, condition: str, seed: int, rend
     metrics = {k: round(float(v), 5) for k, v in outcome.metrics.items() if not k.startswith("tilt_deg.")}
     return {"frames": frames, "success": bool(success), "reason": "" if success else reason,
             "steps": len(frames), "protective_stop": bool(fault is not None and fault.protective_stop),
-            "clamped_steps": clamped, "regrasps": expert.regrasps, "metrics": metrics}
+            "clamped_steps": clamped, "regrasps": expert.regrasps, "metrics": metrics,
+            "noise": {**asdict(noise), "level": round(process.level, 6),
+                      "start_q_rad": [round(float(v), 6) for v in q0]}}
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
@@ -103,7 +198,21 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="first seed S")
     p.add_argument("--out", type=Path, required=True, help="output folder (the dataset root); must not exist")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output of this command")
+    d = ExecutionNoise()
+    p.add_argument("--noise-pos-m", type=float, default=d.pos_std_m,
+                   help="DART: std of the executed target's position offset at full level (m; 0 = none)")
+    p.add_argument("--noise-yaw-rad", type=float, default=d.yaw_std_rad,
+                   help="DART: std of the executed target's yaw offset at full level (rad; 0 = none)")
+    p.add_argument("--noise-correlation", type=float, default=d.correlation,
+                   help="AR(1) coefficient of the offsets from one decision to the next")
+    p.add_argument("--start-jitter-rad", type=float, default=d.start_jitter_rad,
+                   help="perturb the start pose's joints by up to this much (rad; 0 = home)")
     return p.parse_args(argv)
+
+
+def noise_of(args: argparse.Namespace) -> ExecutionNoise:
+    return ExecutionNoise(pos_std_m=args.noise_pos_m, yaw_std_rad=args.noise_yaw_rad,
+                          correlation=args.noise_correlation, start_jitter_rad=args.start_jitter_rad)
 
 
 def _check_args(args: argparse.Namespace) -> list[Task]:
@@ -124,6 +233,10 @@ def _check_args(args: argparse.Namespace) -> list[Task]:
         raise ValueError(f"--episodes: expected a positive integer, got {args.episodes}")
     if args.seed < 0:
         raise ValueError(f"--seed: expected a non-negative integer, got {args.seed}")
+    try:
+        noise_of(args)
+    except ValueError as e:
+        raise ValueError(f"--noise-*/--start-jitter-rad: {e}") from None
     out: Path = args.out
     if out.exists():
         if not args.overwrite:
@@ -135,7 +248,7 @@ def _check_args(args: argparse.Namespace) -> list[Task]:
 
 
 def record(tasks: list[Task], condition: str, episodes: int, seed: int, out: Path,
-           command: str = "", log=print) -> dict:
+           command: str = "", log=print, noise: ExecutionNoise = ExecutionNoise()) -> dict:
     """Record ``episodes`` expert episodes per task into the dataset ``out``; returns the summary."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -148,7 +261,7 @@ def record(tasks: list[Task], condition: str, episodes: int, seed: int, out: Pat
                                     use_videos=True, video_backend="pyav",
                                     features=dataset_features(env.options.image_size))
     summary = {"command": command, "condition": condition, "first_seed": seed, "episodes_per_task": episodes,
-               "fps": FPS, "failure_policy": "failed episodes are not written to the dataset; "
+               "fps": FPS, "noise": asdict(noise), "failure_policy": "failed episodes are not written to the dataset; "
                                              "they are listed here with recorded = false",
                "tasks": {}, "episodes": []}
     t_start = time.perf_counter()
@@ -158,7 +271,7 @@ def record(tasks: list[Task], condition: str, episodes: int, seed: int, out: Pat
             t_task = time.perf_counter()
             for i in range(episodes):
                 t_ep = time.perf_counter()
-                ep = run_expert_episode(env, task, condition, seed + i)
+                ep = run_expert_episode(env, task, condition, seed + i, noise=noise)
                 frames = ep.pop("frames")
                 ep_index = None
                 if ep["success"]:
@@ -204,7 +317,7 @@ def main(argv: list[str]) -> int:
         return 2
     command = "reconvla-ur5 record-demos " + " ".join(argv)
     summary = record(tasks, args.condition, args.episodes, args.seed, args.out, command=command,
-                     log=lambda m: print(m, file=sys.stderr, flush=True))
+                     log=lambda m: print(m, file=sys.stderr, flush=True), noise=noise_of(args))
     for name, t in summary["tasks"].items():
         print(f"{name}: {t['succeeded']}/{t['attempted']} succeeded ({100 * t['success_rate']:.0f}%), {t['wall_s']} s")
     print(f"{summary['recorded_episodes']} episodes ({summary['recorded_frames']} frames) in {args.out}, "

@@ -124,7 +124,7 @@ class SceneOptions:
     floor_rgba: tuple[float, float, float, float] = C.FLOOR_RGBA
     shadowsize: int = C.SHADOW_SIZE
     offsamples: int = 0
-    cast_shadows: bool = True
+    cast_shadows: bool = C.CAST_SHADOWS
 
     def __post_init__(self) -> None:
         if len(self.image_size) != 2 or not all(isinstance(v, int) and 8 <= v <= 4096 for v in self.image_size):

@@ -14,8 +14,8 @@ def test_writes_a_readable_dataset_and_summary(tmp_path, capsys, monkeypatch):
 
     real = record_demos.run_expert_episode
 
-    def second_seed_fails(env, task, condition, seed, render=True):
-        ep = real(env, task, condition, seed, render=render if seed == 3 else False)
+    def second_seed_fails(env, task, condition, seed, render=True, noise=record_demos.ExecutionNoise()):
+        ep = real(env, task, condition, seed, render=render if seed == 3 else False, noise=noise)
         if seed == 4:   # a failed episode must be listed but kept out of the dataset
             ep.update(success=False, reason="forced failure")
         return ep
