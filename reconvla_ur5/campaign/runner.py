@@ -208,10 +208,10 @@ def run_trial(job: dict, operator=None) -> tuple[dict, str]:
     """One trial into ``staging/``; returns ``(row, staged folder)`` for the caller to commit.
 
     Writes the in-progress marker first, so a trial that dies leaves it behind."""
-    from reconvla_ur5.camera.twin import twin_cameras
-    from reconvla_ur5.control.build import load_reliability, make_loop
+    from reconvla_ur5.control.build import load_reliability
+    from reconvla_ur5.control.episode import run_twin_episode
     from reconvla_ur5.control.operator import OperatorChannel
-    from reconvla_ur5.control.records import EVENT_SMD_HALT, EpisodeWriter
+    from reconvla_ur5.control.records import EVENT_SMD_HALT
     from reconvla_ur5.files import write_json_atomic
     from reconvla_ur5.reliability.cqr import features
     from reconvla_ur5.sim.episode import TaskEnv
@@ -245,25 +245,9 @@ def run_trial(job: dict, operator=None) -> tuple[dict, str]:
         operator.subscribe_decisions(score_variants)
     env = TaskEnv(cfg)
     try:
-        env.reset(task, cell.condition, job["seed"], render=False)
-        cameras = twin_cameras(env.twin, cfg.loop.cameras)
-        loop = make_loop(cfg, env.arm, cameras, policy, cqr, smd, threshold, operator)
-        operator.begin_trial(index=job["index"], total=job["trials"], name=name, task=task.name,
-                             condition=cell.condition, mode=cfg.reliability.mode, k=cfg.reliability.k,
-                             seed=job["seed"], folder=staged, arm=env.arm, twin=env.twin)
-        writer = EpisodeWriter(staged)
-        try:
-            result = loop.run_episode(task.instruction, seed=job["seed"], max_steps=job["max_steps"] or task.max_steps,
-                                      writer=writer, done=env.success,
-                                      meta={"task": task.name, "condition": cell.condition})
-        finally:
-            writer.close()
-            for cam in cameras.values():
-                cam.stop()
-        outcome = env.outcome()
-        result.success = bool(outcome.success)
-        result.end_reason += f" ({outcome.reason})" if result.end_reason == "max_steps" else ""
-        writer.finish(result)
+        result = run_twin_episode(cfg, env, (policy, cqr, smd, threshold), task, cell.condition, job["seed"],
+                                  staged, max_steps=job["max_steps"], operator=operator,
+                                  trial={"index": job["index"], "total": job["trials"], "name": name})
     finally:
         env.close()
     halt_zone = None

@@ -115,10 +115,9 @@ def run_episodes(cfg, *, task_name: str, condition: str, episodes: int, seed: in
     without one, halts are answered on stdin when ``[loop] on_halt = "wait"``."""
     import torch
 
-    from reconvla_ur5.camera.twin import twin_cameras
-    from reconvla_ur5.control.build import load_policy, load_reliability, make_arm, make_loop, open_ur5
+    from reconvla_ur5.control.build import load_policy, load_reliability
+    from reconvla_ur5.control.episode import run_twin_episode
     from reconvla_ur5.control.operator import OperatorChannel, read_stdin_commands
-    from reconvla_ur5.control.records import EpisodeWriter
     from reconvla_ur5.files import write_json_atomic
     from reconvla_ur5.sim.tasks import load_task
 
@@ -143,47 +142,61 @@ def run_episodes(cfg, *, task_name: str, condition: str, episodes: int, seed: in
             break
         ep_seed = seed + i
         name = f"{task.name}-{condition}-{cfg.reliability.mode}-s{ep_seed}"
-        if cfg.robot.kind == "twin":
-            from reconvla_ur5.sim.episode import TaskEnv
-
-            env = env or TaskEnv(cfg)
-            env.reset(task, condition, ep_seed, render=False)
-            arm, cameras, done = env.arm, twin_cameras(env.twin, cfg.loop.cameras), env.success
-        else:
-            backend, cameras = open_ur5(cfg)
-            arm, done = make_arm(cfg, backend), None
-        loop = make_loop(cfg, arm, cameras, policy, cqr, smd, threshold, operator)
-        operator.begin_trial(index=i, total=episodes, name=name, task=task.name, condition=condition,
-                             mode=cfg.reliability.mode, k=cfg.reliability.k, seed=ep_seed,
-                             folder=out / "episodes" / name, arm=arm, twin=env.twin if env is not None else None)
+        folder = out / "episodes" / name
         bar = Progress(steps_limit, f"{name}", progress)
-        operator.subscribe(bar)
-        writer = EpisodeWriter(out / "episodes" / name)
+
+        def label(result, name=name):
+            if operator.label_trials:  # the operator judges the trial on the panel before the next one
+                result.operator_label = operator.wait_for_label(name)
+                if result.success is None and result.operator_label is not None:
+                    result.success = result.operator_label["success"]
+
         try:
-            result = loop.run_episode(task.instruction, seed=ep_seed, max_steps=steps_limit, writer=writer,
-                                      done=done, meta={"task": task.name, "condition": condition})
+            if cfg.robot.kind == "twin":
+                from reconvla_ur5.sim.episode import TaskEnv
+
+                env = env or TaskEnv(cfg)
+                result = run_twin_episode(cfg, env, (policy, cqr, smd, threshold), task, condition, ep_seed,
+                                          folder, max_steps=steps_limit, operator=operator, observers=(bar,),
+                                          trial={"index": i, "total": episodes, "name": name},
+                                          before_finish=label)
+            else:
+                result = _ur5_episode(cfg, (policy, cqr, smd, threshold), task, condition, ep_seed, folder,
+                                      steps_limit, operator, {"index": i, "total": episodes, "name": name},
+                                      bar, label)
         finally:
-            operator.unsubscribe(bar)
             bar.close()
-            writer.close()
-            for cam in cameras.values():
-                cam.stop()
-            if cfg.robot.kind != "twin":
-                backend.disconnect()
-        if env is not None:
-            outcome = env.outcome()
-            result.success = bool(outcome.success)
-            result.end_reason += f" ({outcome.reason})" if result.end_reason == "max_steps" else ""
-        if operator.label_trials:  # the operator judges the trial on the panel before the next one
-            result.operator_label = operator.wait_for_label(name)
-            if result.success is None and result.operator_label is not None:
-                result.success = result.operator_label["success"]
-        writer.finish(result)
         summary["episodes"].append(result.to_json())
         write_json_atomic(out / "summary.json", summary)
     if env is not None:
         env.close()
     return summary
+
+
+def _ur5_episode(cfg, parts, task, condition, seed, folder, max_steps, operator, trial, bar, label):
+    """One episode on a real arm: the scene is the real one, ``success`` stays for the operator."""
+    from reconvla_ur5.control.build import make_arm, make_loop, open_ur5
+    from reconvla_ur5.control.records import EpisodeWriter
+
+    backend, cameras = open_ur5(cfg)
+    arm = make_arm(cfg, backend)
+    loop = make_loop(cfg, arm, cameras, *parts, operator)
+    operator.begin_trial(**trial, task=task.name, condition=condition, mode=cfg.reliability.mode,
+                         k=cfg.reliability.k, seed=seed, folder=folder, arm=arm, twin=None)
+    operator.subscribe(bar)
+    writer = EpisodeWriter(folder)
+    try:
+        result = loop.run_episode(task.instruction, seed=seed, max_steps=max_steps, writer=writer,
+                                  meta={"task": task.name, "condition": condition})
+    finally:
+        operator.unsubscribe(bar)
+        writer.close()
+        for cam in cameras.values():
+            cam.stop()
+        backend.disconnect()
+    label(result)
+    writer.finish(result)
+    return result
 
 
 def describe(summary: dict) -> str:

@@ -518,6 +518,7 @@ class Controller:
         self.safety_mode = ur.SAFETY_MODE_NORMAL
         self.program_running = True
         self.stop_reason = ""
+        self.protective_stop_reason = ""   # the last protective stop's cause (kept past stopScript)
         # Rows: the net force on each part, then the gripper's torque about the world origin.
         self.force_filtered = np.zeros((self.n_parts + 1, 3))
         self.clear_force_filter()
@@ -575,7 +576,7 @@ class Controller:
         """Freeze the arm where it is and halt the program (safety mode 3)."""
         self._freeze()
         self.safety_mode = ur.SAFETY_MODE_PROTECTIVE_STOP
-        self.stop_reason = reason
+        self.stop_reason = self.protective_stop_reason = reason
 
     def emergency_stop(self) -> None:
         self._freeze()
