@@ -190,6 +190,39 @@ def load_demos(root: str | Path, image_size: int,
                       episode_end)
 
 
+def concat_demos(parts: list[DemoFrames]) -> DemoFrames:
+    """Several demonstration sets as one: episodes renumbered in order, instructions merged by text."""
+    if len(parts) == 1:
+        return parts[0]
+    tasks: list[str] = []
+    for part in parts:
+        tasks += [t for t in part.tasks if t not in tasks]
+    episode, task, end = [], [], []
+    offset_ep = offset_row = 0
+    for part in parts:
+        episode.append(part.episode_index - part.episode_index.min() + offset_ep if len(part) else part.episode_index)
+        task.append(np.array([tasks.index(t) for t in part.tasks], dtype=np.int64)[part.task_index])
+        end.append(part.episode_end + offset_row)
+        offset_ep = int(episode[-1].max()) + 1 if len(part) else offset_ep
+        offset_row += len(part)
+    return DemoFrames({c: np.concatenate([p.images[c] for p in parts]) for c in parts[0].images},
+                      np.concatenate([p.state for p in parts]), np.concatenate([p.action for p in parts]),
+                      np.concatenate(episode), np.concatenate([p.frame_index for p in parts]),
+                      np.concatenate(task), tasks, np.concatenate(end))
+
+
+def recorded_seeds(root: str | Path) -> dict[str, list[int]]:
+    """Scene seeds per task of a ``record-demos`` set (its ``summary.json``; every attempt,
+    recorded or not, since a failed attempt's scene was seen too). ``{}`` without a summary."""
+    path = Path(root) / "summary.json"
+    if not path.is_file():
+        return {}
+    seeds: dict[str, list[int]] = {}
+    for ep in json.loads(path.read_text()).get("episodes", []):
+        seeds.setdefault(ep["task"], []).append(int(ep["seed"]))
+    return {t: sorted(set(v)) for t, v in seeds.items()}
+
+
 def split_episodes(episodes: np.ndarray, holdout_fraction: float,
                    seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Split episode ids into (train, held-out) — by episode, never by frame."""

@@ -14,6 +14,7 @@ import json
 import math
 import os
 import shlex
+import shutil
 import sys
 import time
 from dataclasses import replace
@@ -26,7 +27,7 @@ from tqdm import tqdm
 from reconvla_ur5.files import write_json_atomic
 from reconvla_ur5.policy.compact import (CompactFlowConfig, CompactFlowPolicy, Normalizer,
                                          count_parameters)
-from reconvla_ur5.policy.dataset import DemoFrames, load_demos, split_episodes
+from reconvla_ur5.policy.dataset import DemoFrames, concat_demos, load_demos, recorded_seeds, split_episodes
 from reconvla_ur5.policy.protocol import Observation
 
 EXECUTED_STEP = 0  # the chunk's first action is the one a receding-horizon loop executes
@@ -34,8 +35,15 @@ EXECUTED_STEP = 0  # the chunk's first action is the one a receding-horizon loop
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="reconvla-ur5 train-policy", description=__doc__.splitlines()[0])
-    p.add_argument("--dataset", required=True, type=Path, help="LeRobotDataset v3 folder")
+    p.add_argument("--dataset", required=True, type=Path, nargs="+",
+                   help="LeRobotDataset v3 folder(s); several are trained on as one set")
     p.add_argument("--out", required=True, type=Path, help="checkpoint folder to write")
+    p.add_argument("--ema", type=float, default=0.999,
+                   help="decay of the exponential moving average of the weights that is saved (0: none)")
+    p.add_argument("--checkpoint-every", type=int, default=0,
+                   help="also write OUT/step-NNNNNN (and the resume state) every N steps (0: only at the end)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in OUT from its last resume state (same arguments)")
     p.add_argument("--seed", type=int, default=0, help="seeds init, batches, noise, split")
     p.add_argument("--steps", type=int, default=3000, help="optimiser steps")
     p.add_argument("--batch-size", type=int, default=64, help="frames per step")
@@ -59,7 +67,93 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     for name in ("steps", "batch_size", "flow_samples", "val_every", "eval_k", "threads"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not 0.0 <= args.ema < 1.0:
+        p.error(f"--ema must be in [0, 1), got {args.ema}")
+    if args.checkpoint_every < 0:
+        p.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     return args
+
+
+# The arguments a resumed run must share with the run it continues.
+RUN_KEYS = ("dataset", "seed", "steps", "batch_size", "flow_samples", "lr", "warmup_steps", "holdout",
+            "val_every", "threads", "shift_px", "image_size", "width", "expert_layers", "chunk_size", "ema",
+            "checkpoint_every")
+RESUME_DIR = "resume"
+
+
+def run_signature(args: argparse.Namespace) -> dict:
+    return {k: ([str(p) for p in v] if k == "dataset" else v) for k, v in vars(args).items() if k in RUN_KEYS}
+
+
+class EMA:
+    """Exponential moving average of a model's floating-point weights (what is saved and
+    evaluated). The decay warms up as ``min(decay, (1 + t) / (10 + t))``, so early averages
+    are not dominated by the random initial weights."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        d = min(self.decay, (1 + step) / (10 + step))
+        for k, v in model.state_dict().items():
+            if v.dtype.is_floating_point:
+                self.shadow[k].mul_(d).add_(v.detach(), alpha=1.0 - d)
+            else:
+                self.shadow[k].copy_(v)
+
+
+def save_resume(folder: Path, step: int, model, ema: EMA | None, opt, gen: torch.Generator,
+                rng: np.random.Generator, losses: list[float], val: list, train_s: float, signature: dict) -> None:
+    """Everything a run needs to continue bit for bit: weights, EMA, AdamW moments, both
+    generators, the logs; safetensors + JSON (no pickle), written to a temp folder and renamed."""
+    from safetensors.torch import save_file
+
+    tmp = folder.with_name(folder.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
+    if ema is not None:
+        tensors.update({f"ema.{k}": v.contiguous() for k, v in ema.shadow.items()})
+    names = [n for n, _ in model.named_parameters()]
+    params = [p for _, p in model.named_parameters()]
+    for name, p in zip(names, params, strict=True):
+        for key, value in opt.state.get(p, {}).items():
+            tensors[f"opt.{name}.{key}"] = torch.as_tensor(value).detach().contiguous()
+    tensors["generator"] = gen.get_state()
+    save_file(tensors, str(tmp / "state.safetensors"))
+    (tmp / "state.json").write_text(json.dumps({"step": step, "rng": rng.bit_generator.state, "losses": losses,
+                                                "val": val, "train_s": train_s, "run": signature}) + "\n")
+    shutil.rmtree(folder, ignore_errors=True)
+    os.replace(tmp, folder)
+
+
+def load_resume(folder: Path, model, ema: EMA | None, opt, gen: torch.Generator, rng: np.random.Generator,
+                signature: dict) -> tuple[int, list[float], list, float]:
+    """Restore :func:`save_resume`'s state; refuses a run with other arguments."""
+    from safetensors.torch import load_file
+
+    if not (folder / "state.json").is_file():
+        raise FileNotFoundError(f"--resume: {folder} holds no resume state (state.json); "
+                                f"was the run started with --checkpoint-every?")
+    meta = json.loads((folder / "state.json").read_text())
+    if meta["run"] != signature:
+        diff = sorted(k for k in signature if meta["run"].get(k) != signature[k])
+        raise ValueError(f"--resume: the run in {folder.parent} was started with other arguments ({', '.join(diff)}); "
+                         f"resume it with the same ones")
+    tensors = load_file(str(folder / "state.safetensors"))
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    if ema is not None:
+        ema.shadow = {k[4:]: v.clone() for k, v in tensors.items() if k.startswith("ema.")}
+    for name, p in model.named_parameters():
+        state = {key.split(".")[-1]: v for key, v in tensors.items()
+                 if key.startswith(f"opt.{name}.") and key.count(".") == name.count(".") + 2}
+        if state:
+            opt.state[p] = state
+    gen.set_state(tensors["generator"])
+    rng.bit_generator.state = meta["rng"]
+    return meta["step"], meta["losses"], [tuple(v) for v in meta["val"]], meta["train_s"]
 
 
 def random_shift(images: torch.Tensor, max_px: int, gen: torch.Generator) -> torch.Tensor:
@@ -177,9 +271,18 @@ def train(args: argparse.Namespace) -> dict:
     torch.manual_seed(args.seed)
     config = replace(CompactFlowConfig(), image_size=args.image_size, width=args.width,
                      expert_layers=args.expert_layers, chunk_size=args.chunk_size)
+    signature = run_signature(args)
+    resume_dir = args.out / RESUME_DIR
+    if args.resume and not (resume_dir / "state.json").is_file():
+        raise FileNotFoundError(f"--resume: {resume_dir} holds no resume state (state.json); "
+                                f"was the run started with --checkpoint-every?")
     t_load = time.perf_counter()
-    frames = load_demos(args.dataset, config.image_size, config.cameras)
+    frames = concat_demos([load_demos(d, config.image_size, config.cameras) for d in args.dataset])
     load_s = time.perf_counter() - t_load
+    seeds: dict[str, list[int]] = {}
+    for d in args.dataset:
+        for task, v in recorded_seeds(d).items():
+            seeds[task] = sorted(set(seeds.get(task, [])) | set(v))
     train_eps, held_eps = split_episodes(frames.episodes(), args.holdout, args.seed)
     train_idx = np.flatnonzero(np.isin(frames.episode_index, train_eps))
     held_idx = np.flatnonzero(np.isin(frames.episode_index, held_eps))
@@ -197,12 +300,19 @@ def train(args: argparse.Namespace) -> dict:
     val_gen = torch.Generator().manual_seed(args.seed + 1)
     val_noise = torch.randn(val_actions.shape, generator=val_gen)
     val_t = sample_time(len(val_idx), val_gen)
+    ema = EMA(model, args.ema) if args.ema > 0 else None
 
-    def val_loss() -> float:
+    def saved_weights() -> dict[str, torch.Tensor]:
+        return ema.shadow if ema is not None else model.state_dict()
+
+    def val_loss() -> float:  # of the weights that are saved
+        trained = {k: v.clone() for k, v in model.state_dict().items()}
+        model.load_state_dict(saved_weights())
         model.eval()
         with torch.no_grad():
             prefix = model.encode_prefix(*val_inputs)
             loss = model.flow_loss(prefix, val_actions, val_noise, val_t, val_pad).item()
+        model.load_state_dict(trained)
         model.train()
         return loss
 
@@ -214,11 +324,37 @@ def train(args: argparse.Namespace) -> dict:
         frac = (step - args.warmup_steps) / max(1, args.steps - args.warmup_steps)
         return args.lr * (0.1 + 0.45 * (1 + math.cos(math.pi * min(1.0, frac))))
 
-    losses: list[float] = []
-    val = [(0, val_loss())]
+    def run_summary(step: int, losses: list[float], val: list, train_s: float) -> dict:
+        return {
+            "command": "reconvla-ur5 train-policy " + shlex.join(args.argv),
+            "seed": args.seed, "steps": step, "steps_planned": args.steps, "batch_size": args.batch_size,
+            "flow_samples": args.flow_samples, "lr": args.lr, "shift_px": shift_px, "ema": args.ema,
+            "threads": args.threads, "dataset": [str(d) for d in args.dataset], "demo_seeds": seeds,
+            "episodes": {"train": [int(e) for e in train_eps], "held_out": [int(e) for e in held_eps]},
+            "frames": {"train": int(len(train_idx)), "held_out": int(len(held_idx))},
+            "tasks": frames.tasks, "parameters": count_parameters(model).total,
+            "load_s": load_s, "train_s": train_s,
+            "final_train_loss_mean_last_100": float(np.mean(losses[-100:])) if losses else None,
+            "held_out_loss_initial": val[0][1], "held_out_loss_final": val[-1][1],
+        }
+
+    def write_checkpoint(folder: Path, step: int, losses: list[float], val: list, train_s: float) -> dict:
+        summary = run_summary(step, losses, val, train_s)
+        trained = {k: v.clone() for k, v in model.state_dict().items()}
+        model.load_state_dict(saved_weights())
+        policy.save(folder, extra={"training": summary})
+        model.load_state_dict(trained)
+        return summary
+
+    start, losses, val, train_s_before = 0, [], [], 0.0
+    if args.resume:
+        start, losses, val, train_s_before = load_resume(resume_dir, model, ema, opt, gen, rng, signature)
+    else:
+        val = [(0, val_loss())]
     r = args.flow_samples
     t0, cpu0 = time.perf_counter(), time.process_time()
-    bar = tqdm(range(args.steps), desc="train-policy", mininterval=2.0, file=sys.stderr)
+    bar = tqdm(range(start, args.steps), desc="train-policy", mininterval=2.0, file=sys.stderr,
+               initial=start, total=args.steps)
     for step in bar:
         for group in opt.param_groups:
             group["lr"] = lr_at(step)
@@ -232,11 +368,18 @@ def train(args: argparse.Namespace) -> dict:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
+        if ema is not None:
+            ema.update(model, step)
         losses.append(loss.item())
         if (step + 1) % args.val_every == 0 or step + 1 == args.steps:
             val.append((step + 1, val_loss()))
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", held_out=f"{val[-1][1]:.4f}")
-    train_s, train_cpu_s = time.perf_counter() - t0, time.process_time() - cpu0
+        if args.checkpoint_every and (step + 1) % args.checkpoint_every == 0 and step + 1 < args.steps:
+            elapsed = train_s_before + time.perf_counter() - t0
+            write_checkpoint(args.out / f"step-{step + 1:06d}", step + 1, losses, val, elapsed)
+            save_resume(resume_dir, step + 1, model, ema, opt, gen, rng, losses, val, elapsed, signature)
+    train_s, train_cpu_s = train_s_before + time.perf_counter() - t0, time.process_time() - cpu0
+    model.load_state_dict(saved_weights())
     model.eval()
 
     eval_pool = held_idx if len(held_idx) else train_idx
@@ -246,23 +389,13 @@ def train(args: argparse.Namespace) -> dict:
     evaluation["held_out"] = bool(len(held_idx))
     evaluation["eval_s"] = time.perf_counter() - t_eval
 
-    summary = {
-        "command": "reconvla-ur5 train-policy " + shlex.join(args.argv),
-        "seed": args.seed, "steps": args.steps, "batch_size": args.batch_size,
-        "flow_samples": args.flow_samples, "lr": args.lr, "shift_px": shift_px,
-        "threads": args.threads, "dataset": str(args.dataset),
-        "episodes": {"train": [int(e) for e in train_eps], "held_out": [int(e) for e in held_eps]},
-        "frames": {"train": int(len(train_idx)), "held_out": int(len(held_idx))},
-        "tasks": frames.tasks, "parameters": count_parameters(model).total,
-        "load_s": load_s, "train_s": train_s, "train_cpu_s": train_cpu_s,
-        "final_train_loss_mean_last_100": float(np.mean(losses[-100:])),
-        "held_out_loss_initial": val[0][1], "held_out_loss_final": val[-1][1],
-    }
+    summary = {**run_summary(args.steps, losses, val, train_s), "train_cpu_s_this_process": train_cpu_s}
     args.out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(args.out / "train_log.json", {**summary, "loss": losses, "held_out_loss": val})
     write_json_atomic(args.out / "eval.json", evaluation)
     plot_loss(args.out / "loss.png", losses, val)
     policy.save(args.out, extra={"training": summary})
+    shutil.rmtree(resume_dir, ignore_errors=True)  # the run is complete
     return {**summary, "eval": evaluation}
 
 

@@ -96,3 +96,72 @@ def test_cli_rejects_a_missing_dataset_without_writing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("train-policy:") and "nope" in err and "meta/info.json" in err
     assert not out.exists()
+
+
+def test_an_interrupted_run_resumed_ends_bit_identical_to_an_uninterrupted_one(demos, tmp_path, monkeypatch):
+    from safetensors.torch import load_file
+
+    from reconvla_ur5.policy import train as train_mod
+
+    args = ["--dataset", str(demos), "--seed", "2", *TINY, "--checkpoint-every", "20"]
+    straight = tmp_path / "straight"
+    assert train_main([*args, "--out", str(straight)]) == 0
+    assert (straight / "step-000020" / "model.safetensors").is_file()
+    assert not (straight / "resume").exists()   # a finished run keeps no resume state
+
+    real, calls = train_mod.Batcher.__call__, {"n": 0}
+
+    def dies_at_step_25(self, idx, shift_px=0, gen=None):
+        if shift_px:   # training batches (the held-out batch is built without shifts)
+            calls["n"] += 1
+            if calls["n"] == 25:
+                raise KeyboardInterrupt
+        return real(self, idx, shift_px, gen)
+
+    cut = tmp_path / "cut"
+    monkeypatch.setattr(train_mod.Batcher, "__call__", dies_at_step_25)
+    with pytest.raises(KeyboardInterrupt):
+        train_main([*args, "--out", str(cut)])
+    monkeypatch.setattr(train_mod.Batcher, "__call__", real)
+    assert json.loads((cut / "resume" / "state.json").read_text())["step"] == 20
+    # Another run's arguments are refused, the same ones continue.
+    assert train_main([*args[:-1], "10", "--out", str(cut), "--resume"]) == 2
+    assert train_main([*args, "--out", str(cut), "--resume"]) == 0
+    a, b = load_file(str(straight / "model.safetensors")), load_file(str(cut / "model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    la, lb = (json.loads((d / "train_log.json").read_text()) for d in (straight, cut))
+    assert la["loss"] == lb["loss"] and la["held_out_loss"] == lb["held_out_loss"]
+
+
+def test_ema_weights_are_saved_and_differ_from_the_last_step(demos, tmp_path):
+    from safetensors.torch import load_file
+
+    base = ["--dataset", str(demos), "--seed", "4", *TINY]
+    assert train_main([*base, "--out", str(tmp_path / "ema")]) == 0
+    assert train_main([*base, "--ema", "0", "--out", str(tmp_path / "raw")]) == 0
+    ema, raw = (load_file(str(tmp_path / d / "model.safetensors")) for d in ("ema", "raw"))
+    w = "action_out_proj.weight"
+    assert not torch.equal(ema[w], raw[w])
+    # Same data, noise and steps: the average stays near the trained weights.
+    assert float((ema[w] - raw[w]).abs().max()) < float(raw[w].abs().max())
+
+
+def test_several_datasets_train_as_one_set(demos, tmp_path):
+    from reconvla_ur5.policy.dataset import concat_demos
+
+    other = write_synthetic_demos(tmp_path / "other", episodes=2, length=7, seed=5,
+                                  tasks=("move the blue bin near the red cube", "a third instruction"))
+    a, b = load_demos(demos, 32), load_demos(other, 32)
+    both = concat_demos([a, b])
+    assert len(both) == len(a) + len(b) and len(both.episodes()) == len(a.episodes()) + len(b.episodes())
+    assert both.tasks == [*a.tasks, "a third instruction"]
+    assert [both.tasks[i] for i in both.task_index[len(a):]] == [b.tasks[i] for i in b.task_index]
+    # Chunks never cross from one set's last episode into the other's first.
+    chunk, pad = both.chunk_indices(np.array([len(a) - 1]), 8)
+    assert (chunk < len(a)).all() and pad[0, 1:].all()
+    np.testing.assert_array_equal(both.images["wrist"][len(a):], b.images["wrist"])
+    out = tmp_path / "ckpt"
+    assert train_main(["--dataset", str(demos), str(other), "--out", str(out), "--seed", "1", *TINY]) == 0
+    log = json.loads((out / "train_log.json").read_text())
+    assert log["dataset"] == [str(demos), str(other)]
+    assert sum(log["frames"].values()) == len(both)
