@@ -18,6 +18,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record-demos": ("reconvla_ur5.sim.record_demos:main",
                      "record scripted-expert demonstrations on the twin"),
     "train-policy": ("reconvla_ur5.policy.train:main", "train the compact sim policy"),
+    "evaluate-policy": ("reconvla_ur5.campaign.policy_eval:main",
+                        "closed-loop success of policy checkpoints on the twin; keep the best"),
     "twin-server": ("reconvla_ur5.sim.rtde_server:main",
                     "serve the twin over RTDE, dashboard and script ports"),
     "calibrate": ("reconvla_ur5.calibration.cli:main",
