@@ -125,8 +125,9 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("smd", help="μ, Σ from expert states → threshold (γ-quantile or Youden)",
                        description="Fit the state Mahalanobis statistics on the demonstration "
                        "set's observation.state and choose the halt threshold.")
-    s.add_argument("--dataset", type=Path, default=DEFAULT_DATASET,
-                   help=f"LeRobotDataset v3 demonstration folder (default {DEFAULT_DATASET})")
+    s.add_argument("--dataset", type=Path, nargs="+", default=[DEFAULT_DATASET],
+                   help=f"LeRobotDataset v3 demonstration folder(s), read as one set "
+                   f"(default {DEFAULT_DATASET})")
     s.add_argument("--out", type=Path, default=DEFAULT_SMD_OUT,
                    help=f"artifact folder, replaced atomically (default {DEFAULT_SMD_OUT})")
     s.add_argument("--method", choices=("quantile", "youden"), default="quantile",
@@ -317,7 +318,7 @@ def run_cqr(args, argv: list[str]) -> int:
 
 
 def run_smd(args, argv: list[str]) -> int:
-    from reconvla_ur5.policy.dataset import load_demos
+    from reconvla_ur5.policy.dataset import concat_demos, load_demos
 
     if args.method == "youden" and args.campaign is None:
         raise ValueError("--method youden needs --campaign DIR (a labelled calibration "
@@ -326,7 +327,7 @@ def run_smd(args, argv: list[str]) -> int:
         raise ValueError("give --campaign or --calibration-dataset, not both")
     campaign = (smd_cal.read_campaigns(args.campaign, args.campaign_distances)
                 if args.campaign is not None else None)
-    demos = load_demos(args.dataset, 1, cameras=())  # states only: no video is decoded
+    demos = concat_demos([load_demos(d, 1, cameras=()) for d in args.dataset])  # states only: no video decoded
     states, episodes = demos.state.astype(np.float64), demos.episode_index
     if campaign is None and args.calibration_dataset is None:
         cal = smd_cal.fit_holdout_quantile(states, episodes, gamma=args.gamma,
@@ -370,7 +371,7 @@ def run_smd(args, argv: list[str]) -> int:
             [d for d, f in zip(per_episode, campaign.failed) if f == want], cal.smd.threshold)
             for want in (False, True)}
     report = {
-        "command": _command_line(argv), "dataset": str(args.dataset),
+        "command": _command_line(argv), "dataset": [str(d) for d in args.dataset],
         "state": ("[x, y, z, qx, qy, qz, qw, grip] (m; unit quaternion, sign fixed as in "
                   "robot/state.py; grip in [0, 1])"),
         "n_fit": cal.smd.n_fit, "fit_episodes": int(np.unique(episodes[fit_mask]).size),

@@ -85,6 +85,9 @@ class ExecutionNoise:
     ``yaw_max_rad``; ``level`` is drawn per episode from U[0, 1]. ``start_jitter_rad``
     perturbs the start pose: base, shoulder, elbow and wrist 3 by up to that much each,
     wrist 1 by minus the shoulder's and elbow's sum, so the tool still points down.
+    ``slip_fraction`` of the episodes get a slipped grasp: from ``slip_after_steps``
+    decisions into the first lift to its end the executed grip is forced open (the label
+    stays the expert's), the object falls back, and the expert's re-grasp is recorded.
     """
 
     pos_std_m: float = 0.0
@@ -94,8 +97,12 @@ class ExecutionNoise:
     pos_max_m: float = 0.015
     yaw_max_rad: float = 0.25
     start_jitter_rad: float = 0.0
+    slip_fraction: float = 0.0
+    slip_after_steps: int = 1      # decisions into the lift before the fingers open
 
     def __post_init__(self):
+        if not 0.0 <= self.slip_fraction <= 1.0:
+            raise ValueError(f"noise slip_fraction: expected a number in [0, 1], got {self.slip_fraction!r}")
         for name, value in asdict(self).items():
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"noise {name}: expected a finite number >= 0, got {value!r}")
@@ -155,6 +162,8 @@ def run_expert_episode(env: TaskEnv, task: Task, condition: str, seed: int, rend
     rng = rng_for(seed, "noise", task.name)
     q0 = start_pose(noise, rng)
     process = NoiseProcess(noise, rng)
+    slip = noise.slip_fraction > 0 and bool(rng.uniform() < noise.slip_fraction)
+    lift_steps = 0   # decisions of the first lift so far
     obs = env.reset(task, condition, seed, render=render, q0=q0)
     expert = ScriptedExpert(task)
     expert.reset(env.privileged_state(obs.robot))
@@ -165,8 +174,14 @@ def run_expert_episode(env: TaskEnv, task: Task, condition: str, seed: int, rend
         frame = {"observation.state": obs.state, "action": action}
         frame.update({f"observation.images.{c}": img for c, img in obs.images.items()})
         frames.append(frame)
+        executed = process.perturb(action)
+        if slip and expert.regrasps == 0 and expert.phase == "lift":
+            lift_steps += 1
+            if lift_steps > noise.slip_after_steps:
+                executed = np.array(executed, dtype=np.float32)
+                executed[6] = 0.0
         try:
-            obs = env.step(process.perturb(action), obs.robot, render=render)
+            obs = env.step(executed, obs.robot, render=render)
         except RobotFault as err:
             fault = err
             break
@@ -185,7 +200,7 @@ def run_expert_episode(env: TaskEnv, task: Task, condition: str, seed: int, rend
     return {"frames": frames, "success": bool(success), "reason": "" if success else reason,
             "steps": len(frames), "protective_stop": bool(fault is not None and fault.protective_stop),
             "clamped_steps": clamped, "regrasps": expert.regrasps, "metrics": metrics,
-            "noise": {**asdict(noise), "level": round(process.level, 6),
+            "noise": {**asdict(noise), "level": round(process.level, 6), "slip": slip,
                       "start_q_rad": [round(float(v), 6) for v in q0]}}
 
 
@@ -207,12 +222,15 @@ def _parse(argv: list[str]) -> argparse.Namespace:
                    help="AR(1) coefficient of the offsets from one decision to the next")
     p.add_argument("--start-jitter-rad", type=float, default=d.start_jitter_rad,
                    help="perturb the start pose's joints by up to this much (rad; 0 = home)")
+    p.add_argument("--slip-fraction", type=float, default=d.slip_fraction,
+                   help="share of episodes whose first grasp is made to slip, so the re-grasp is recorded")
     return p.parse_args(argv)
 
 
 def noise_of(args: argparse.Namespace) -> ExecutionNoise:
     return ExecutionNoise(pos_std_m=args.noise_pos_m, yaw_std_rad=args.noise_yaw_rad,
-                          correlation=args.noise_correlation, start_jitter_rad=args.start_jitter_rad)
+                          correlation=args.noise_correlation, start_jitter_rad=args.start_jitter_rad,
+                          slip_fraction=args.slip_fraction)
 
 
 def _check_args(args: argparse.Namespace) -> list[Task]:

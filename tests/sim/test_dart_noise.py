@@ -103,3 +103,25 @@ def test_a_noisy_episode_records_the_experts_corrections(env, monkeypatch):
     expert_path, executed_path = states + labels[:, :3], states + ex[:, :3]
     rough = lambda p: float(np.median(np.linalg.norm(np.diff(p, 2, axis=0), axis=1)))  # noqa: E731
     assert rough(expert_path) < 0.3 * rough(executed_path), (rough(expert_path), rough(executed_path))
+
+
+def test_a_slipped_grasp_is_recorded_with_the_experts_regrasp(env, monkeypatch):
+    task = T.load_task("wipes_near_red_cup")
+    executed = []
+    real_step = env.step
+
+    def spy(action, robot=None, render=True):
+        executed.append(np.array(action))
+        return real_step(action, robot, render)
+
+    monkeypatch.setattr(env, "step", spy)
+    ep = run_expert_episode(env, task, "standard", seed=3, render=False, noise=ExecutionNoise(slip_fraction=1.0))
+    assert ep["success"] and ep["regrasps"] == 1 and ep["noise"]["slip"] is True
+    labels = np.array([f["action"] for f in ep["frames"]])
+    ex = np.array(executed)
+    forced = (ex[:, 6] == 0.0) & (labels[:len(ex), 6] == 1.0)
+    assert forced.sum() >= 3                       # the fingers were opened under a closed label
+    np.testing.assert_array_equal(ex[:, :6], labels[:len(ex), :6])   # no other change without noise
+    # After the slip the expert opened, went back and closed again: two closing phases.
+    closes = np.flatnonzero(np.diff(labels[:, 6]) > 0.5)
+    assert len(closes) == 2
