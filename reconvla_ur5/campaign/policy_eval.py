@@ -12,7 +12,8 @@ figure is the policy's own. Seeds the checkpoint's demonstrations used are refus
 evaluation is on held-out scenes only. Per checkpoint: success per task with Wilson 95 %
 intervals, how the other episodes ended (protective stop by cause, max steps, safety holds),
 written to ``OUT/<checkpoint name>/closed_loop.json`` with every episode's record under
-``OUT/<checkpoint name>/episodes/``. ``--keep-best DEST`` copies the checkpoint with the most
+``OUT/<checkpoint name>/episodes/``; a checkpoint whose weights were already evaluated there
+with the same settings is not run again (its stored result is used). ``--keep-best DEST`` copies the checkpoint with the most
 successes (ties: the later one given) to ``DEST`` and adds its ``closed_loop`` section to
 ``DEST/eval.json``, so the shipped checkpoint is chosen by success, not by loss.
 """
@@ -145,8 +146,19 @@ def evaluate(checkpoints: list[Path], tasks: list[str], episodes: int, seed: int
     if len(set(names)) != len(names):
         raise ValueError(f"--checkpoint: folder names must differ (they name the results), got {names}")
     seeds = list(range(seed, seed + episodes))
+    settings = {"mode": mode, "k": k, "actions_per_decision": actions_per_decision, "max_steps": max_steps,
+                "condition": "standard", "smd_gate": False, "seeds": [seed, seed + episodes - 1],
+                "task_names": list(tasks)}
+    results: dict[str, dict] = {}
     jobs = []
     for ckpt, name in zip(checkpoints, names, strict=True):
+        digest = _weights_sha256(ckpt)
+        done = out / name / RESULT_FILE
+        if done.is_file():  # the same evaluation of the same weights ran before: reuse it
+            old = json.loads(done.read_text())
+            if old.get("weights_sha256") == digest and all(old.get(key) == v for key, v in settings.items()):
+                results[name] = old
+                continue
         used = demo_seeds(ckpt)
         for task in tasks:
             clash = sorted(used.get(task, set()) & set(seeds))
@@ -162,6 +174,7 @@ def evaluate(checkpoints: list[Path], tasks: list[str], episodes: int, seed: int
                              "folder": str(out / name / "episodes" / f"{task}-s{s}")})
     rows: list[dict] = []
     bar = None
+    pending = [c for c, n in zip(checkpoints, names, strict=True) if n not in results]
     if progress:
         from tqdm import tqdm
 
@@ -185,19 +198,23 @@ def evaluate(checkpoints: list[Path], tasks: list[str], episodes: int, seed: int
     finally:
         if bar is not None:
             bar.close()
-    results = {}
-    for ckpt, name in zip(checkpoints, names, strict=True):
+    for ckpt in pending:
+        name = Path(ckpt).resolve().name
         mine = sorted((r for r in rows if r["checkpoint"] == name), key=lambda r: (tasks.index(r["task"]), r["seed"]))
-        summary = {"checkpoint": name, "mode": mode, "k": k, "actions_per_decision": actions_per_decision,
-                   "max_steps": max_steps,
-                   "condition": "standard", "smd_gate": False, "seeds": [seed, seed + episodes - 1],
+        summary = {"checkpoint": name, "weights_sha256": _weights_sha256(ckpt), **settings,
                    **summarise(mine, tasks),
                    "episodes": [{key: r[key] for key in ("task", "seed", "success", "steps", "end_reason",
                                                           "protective_stop", "holds", "wall_s")} for r in mine],
                    "wall_s": round(time.monotonic() - t0, 1), "workers": workers}
         write_json_atomic(out / name / RESULT_FILE, summary)
         results[name] = summary
-    return results
+    return {n: results[n] for n in names}
+
+
+def _weights_sha256(checkpoint: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256((Path(checkpoint) / "model.safetensors").read_bytes()).hexdigest()
 
 
 def keep_best(checkpoints: list[Path], results: dict[str, dict], dest: Path) -> Path:

@@ -102,3 +102,16 @@ def test_keep_best_prefers_more_successes(checkpoints, tmp_path):
     results = {"step-a": {"all": {"successes": 5}}, "step-b": {"all": {"successes": 4}}}
     assert keep_best([a, b], results, tmp_path / "best") == a.resolve()
     assert json.loads((tmp_path / "best" / "eval.json").read_text())["closed_loop"] == results["step-a"]
+
+
+def test_an_evaluation_already_made_is_reused_and_other_settings_run_again(checkpoints, tmp_path):
+    a, _ = checkpoints
+    out = tmp_path / "eval"
+    argv = ["evaluate-policy", "--checkpoint", str(a), "--task", TASK, "--episodes", "1", "--seed", "1001",
+            "--max-steps", "2", "--out", str(out), "--quiet"]
+    assert cli.main(argv) == 0
+    first = json.loads((out / "step-a" / "closed_loop.json").read_text())
+    assert cli.main(argv) == 0
+    assert json.loads((out / "step-a" / "closed_loop.json").read_text())["wall_s"] == first["wall_s"]   # reused
+    assert cli.main([*argv[:-4], "3", "--out", str(out), "--quiet"]) == 0                              # other settings
+    assert json.loads((out / "step-a" / "closed_loop.json").read_text())["max_steps"] == 3
