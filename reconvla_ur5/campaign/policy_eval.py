@@ -228,7 +228,7 @@ def keep_best(checkpoints: list[Path], results: dict[str, dict], dest: Path) -> 
     if src != dest.resolve():
         tmp = dest.with_name(dest.name + ".partial")
         shutil.rmtree(tmp, ignore_errors=True)
-        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("resume*"))
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("resume*", "step-*"))  # not the run's other states
         shutil.rmtree(dest, ignore_errors=True)
         os.replace(tmp, dest)
     eval_path = dest / "eval.json"
