@@ -42,13 +42,12 @@ STOP_CAUSES = (("contact force", "contact force"), ("joint position limit", "joi
 def end_class(row: dict) -> str:
     """How an episode ended, in the categories of ``closed_loop.json``."""
     reason = row.get("end_reason") or ""
+    stop = next((f"protective stop: {label}" for key, label in STOP_CAUSES if key in reason), "protective stop: other")
     if row.get("success"):
-        return "success"
+        # The relation held; a stop while the arm came to rest afterwards is still said.
+        return f"success, then {stop}" if row.get("protective_stop") else "success"
     if row.get("protective_stop"):
-        for key, label in STOP_CAUSES:
-            if key in reason:
-                return f"protective stop: {label}"
-        return "protective stop: other"
+        return stop
     if reason.startswith("max_steps"):
         return "max steps, held by safety" if row.get("holds") else "max steps"
     return reason.split(":")[0] or "other"
@@ -157,7 +156,7 @@ def evaluate(checkpoints: list[Path], tasks: list[str], episodes: int, seed: int
         if done.is_file():  # the same evaluation of the same weights ran before: reuse it
             old = json.loads(done.read_text())
             if old.get("weights_sha256") == digest and all(old.get(key) == v for key, v in settings.items()):
-                results[name] = old
+                results[name] = {**old, **summarise(old["episodes"], tasks)}
                 continue
         used = demo_seeds(ckpt)
         for task in tasks:
