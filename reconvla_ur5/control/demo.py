@@ -16,6 +16,7 @@ from pathlib import Path
 from reconvla_ur5.control.run import describe, run_episodes
 
 MOVE_NEAR_TASKS = ("wipes_near_red_cup", "red_container_near_blue_bin")
+DEFAULT_SEED = 1200
 
 
 def main(argv: list[str]) -> int:
@@ -23,7 +24,9 @@ def main(argv: list[str]) -> int:
 
     parser = argparse.ArgumentParser(prog="reconvla-ur5 demo", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder")
-    parser.add_argument("--seed", type=int, default=0, help="scene layout and policy noise seed")
+    # A scene the policy never saw (its demonstrations used seeds 0-149); README: how many of
+    # the seeds from here on succeed.
+    parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="scene layout and policy noise seed")
     parser.add_argument("--task", choices=MOVE_NEAR_TASKS, default=MOVE_NEAR_TASKS[0])
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="loop configuration (TOML)")
     parser.add_argument("--max-steps", type=int, help="stop earlier than the task's limit (a quick look)")

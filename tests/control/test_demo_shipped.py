@@ -1,12 +1,7 @@
-"""The README's main job, ``reconvla-ur5 demo``, on the shipped sim policy and calibration.
-
-A full episode is slow (up to 150 decisions of K = 10 on a CPU), so it is marked ``slow``;
-the unmarked short version runs five steps of the same command.
-"""
+"""The README's main job, ``reconvla-ur5 demo``, on the shipped sim policy and calibration:
+five steps of it, and its whole default episode, which must succeed (the README says so)."""
 
 import json
-
-import pytest
 
 from reconvla_ur5 import cli
 from reconvla_ur5.control.config import DEFAULT_CONFIG, load_config
@@ -33,10 +28,10 @@ def test_demo_short_on_the_shipped_artifacts(tmp_path, capsys):
     assert ep["scores"]["cqr_chosen"]["max"] is not None and ep["scores"]["smd"]["max"] is not None
 
 
-@pytest.mark.slow
-def test_demo_full_episode(tmp_path, capsys):
+def test_demo_full_episode_succeeds(tmp_path, capsys):
     rc, out = run_demo(tmp_path)
     assert rc == 0, capsys.readouterr().err
     ep = json.loads((out / "summary.json").read_text())["episodes"][0]
-    assert not ep["protective_stop"]
-    assert ep["end_reason"].startswith(("success", "max_steps", "halted_by_smd"))
+    assert ep["success"] and ep["end_reason"] == "success", ep["end_reason"]
+    assert not ep["protective_stop"] and ep["halts"] == 0 and ep["mode"] == "cqr" and ep["smd_gate"]
+    assert "success" in capsys.readouterr().out
