@@ -1,6 +1,8 @@
 """K = 10 shared-prefix sampling of two compact-policy checkpoints, side by side on one thread.
 
-    .venv/bin/python bench/sim_policy_sampling.py --baseline OLD_CHECKPOINT --candidate checkpoints/sim
+    git worktree add /tmp/old 4f7712c   # e.g. the first compact policy, as a baseline
+    .venv/bin/python bench/sim_policy_sampling.py --baseline /tmp/old/checkpoints/sim \
+        --baseline-label "checkpoints/sim at 4f7712c" --candidate checkpoints/sim
 
 The two are called alternately (ABAB...) on the same observations (twin frames of one
 scene), so machine load hits them alike; writes the medians and their ratio to
@@ -34,6 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--baseline", type=Path, required=True)
+    p.add_argument("--baseline-label", help="how the report names the baseline (default: its path)")
     p.add_argument("--candidate", type=Path, default=REPO / "checkpoints" / "sim")
     p.add_argument("--repeats", type=int, default=41)
     p.add_argument("--k", type=int, default=10)
@@ -58,15 +61,16 @@ def main(argv: list[str]) -> int:
     med = {n: statistics.median(v) * 1e3 for n, v in times.items()}
     ratio = med["candidate"] / med["baseline"]
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    rel = lambda q: os.path.relpath(q.resolve(), REPO)  # noqa: E731
+    labels = {"baseline": args.baseline_label or f"`{os.path.relpath(args.baseline.resolve(), REPO)}`",
+              "candidate": f"`{os.path.relpath(args.candidate.resolve(), REPO)}`"}
     text = (f"# K = {args.k} sampling: candidate vs baseline compact checkpoint\n\n"
             f"`bench/sim_policy_sampling.py`, {stamp}; {platform.machine()}, {os.cpu_count()} cores, "
             f"torch {torch.__version__}, 1 thread; 1-min load average {load0:.1f} at the start, "
             f"{os.getloadavg()[0]:.1f} at the end; median of {args.repeats} alternating calls after 2 warm-ups, "
             f"one twin observation (two 128² frames).\n\n"
             f"| checkpoint | folder | parameters | median ms |\n|---|---|---:|---:|\n"
-            + "".join(f"| {n} | `{rel(f)}` | {sum(x.numel() for x in policies[n].model.parameters())} | "
-                      f"{med[n]:.1f} |\n" for n, f in (("baseline", args.baseline), ("candidate", args.candidate)))
+            + "".join(f"| {n} | {labels[n]} | {sum(x.numel() for x in policies[n].model.parameters())} | "
+                      f"{med[n]:.1f} |\n" for n in ("baseline", "candidate"))
             + f"\nRatio candidate / baseline = **{ratio:.2f}** (budget 1.5).\n")
     args.out.write_text(text)
     print(text)

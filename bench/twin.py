@@ -5,9 +5,9 @@
 Physics: simulated seconds per wall-clock second (sim clock) while the arm holds still,
 runs moveL, streams servoL at 125 Hz and speedL, next to bare ``mj_step`` on the same
 model (the controller's share is the difference). Rendering: wall time per 128x128 frame
-for the ``scene`` and ``wrist`` cameras with the cell's settings (shadowsize 1024,
-offsamples 0) and, side by side, with a 512 shadow map, without shadows and with
-MuJoCo's default 4096 shadow map.
+for the ``scene`` and ``wrist`` cameras with the cell's settings (no shadows, since the
+DART-trained policy; offsamples 0) and, side by side, with the earlier 1024 shadow map, a
+512 one and MuJoCo's default 4096 one.
 """
 
 from __future__ import annotations
@@ -125,10 +125,10 @@ def main(argv: list[str] | None = None) -> int:
             physics[name] = max(physics[name], rtf)
 
     render = {}
-    for label, opts in (("cell settings (shadowsize 1024, offsamples 0)", SceneOptions()),
-                        ("shadowsize 512", SceneOptions(shadowsize=512)),
-                        ("no shadows", SceneOptions(cast_shadows=False)),
-                        ("MuJoCo default shadow map 4096", SceneOptions(shadowsize=4096))):
+    for label, opts in (("cell settings (no shadows, offsamples 0)", SceneOptions()),
+                        ("shadows, shadowsize 1024 (the cell's before)", SceneOptions(cast_shadows=True)),
+                        ("shadows, shadowsize 512", SceneOptions(cast_shadows=True, shadowsize=512)),
+                        ("shadows, MuJoCo default map 4096", SceneOptions(cast_shadows=True, shadowsize=4096))):
         twin = Twin(build_scene(OBJECTS, opts), options=opts)
         render[label] = {cam: _render_ms(twin, cam, args.frames) for cam in CAMERAS}
         twin.close()

@@ -20,6 +20,20 @@ def env():
     e.close()
 
 
+@pytest.fixture
+def executed(env, monkeypatch):
+    """The actions ``env.step`` executes, in order (the env's own path, only recorded)."""
+    sent = []
+    real_step = env.step
+
+    def spy(action, robot=None, render=True):
+        sent.append(np.array(action))
+        return real_step(action, robot, render)
+
+    monkeypatch.setattr(env, "step", spy)
+    return sent
+
+
 def offsets_of(noise: ExecutionNoise, action: np.ndarray, n: int = 4000) -> np.ndarray:
     proc = NoiseProcess(noise, np.random.default_rng(0))
     proc.level = 1.0
@@ -73,16 +87,8 @@ def test_bad_noise_is_refused():
             ExecutionNoise(**kwargs)
 
 
-def test_a_noisy_episode_records_the_experts_corrections(env, monkeypatch):
+def test_a_noisy_episode_records_the_experts_corrections(env, executed):
     task = T.load_task("wipes_near_red_cup")
-    executed = []
-    real_step = env.step
-
-    def spy(action, robot=None, render=True):
-        executed.append(np.array(action))
-        return real_step(action, robot, render)
-
-    monkeypatch.setattr(env, "step", spy)
     clean = run_expert_episode(env, task, "standard", seed=7, render=False)
     clean_executed = executed[:]
     executed.clear()
@@ -105,16 +111,8 @@ def test_a_noisy_episode_records_the_experts_corrections(env, monkeypatch):
     assert rough(expert_path) < 0.3 * rough(executed_path), (rough(expert_path), rough(executed_path))
 
 
-def test_a_slipped_grasp_is_recorded_with_the_experts_regrasp(env, monkeypatch):
+def test_a_slipped_grasp_is_recorded_with_the_experts_regrasp(env, executed):
     task = T.load_task("wipes_near_red_cup")
-    executed = []
-    real_step = env.step
-
-    def spy(action, robot=None, render=True):
-        executed.append(np.array(action))
-        return real_step(action, robot, render)
-
-    monkeypatch.setattr(env, "step", spy)
     ep = run_expert_episode(env, task, "standard", seed=3, render=False, noise=ExecutionNoise(slip_fraction=1.0))
     assert ep["success"] and ep["regrasps"] == 1 and ep["noise"]["slip"] is True
     labels = np.array([f["action"] for f in ep["frames"]])
