@@ -149,13 +149,13 @@ def evaluate(checkpoints: list[Path], tasks: list[str], episodes: int, seed: int
                 "condition": "standard", "smd_gate": False, "seeds": [seed, seed + episodes - 1],
                 "task_names": list(tasks)}
     results: dict[str, dict] = {}
+    digests = {name: _weights_sha256(ckpt) for ckpt, name in zip(checkpoints, names, strict=True)}
     jobs = []
     for ckpt, name in zip(checkpoints, names, strict=True):
-        digest = _weights_sha256(ckpt)
         done = out / name / RESULT_FILE
         if done.is_file():  # the same evaluation of the same weights ran before: reuse it
             old = json.loads(done.read_text())
-            if old.get("weights_sha256") == digest and all(old.get(key) == v for key, v in settings.items()):
+            if old.get("weights_sha256") == digests[name] and all(old.get(key) == v for key, v in settings.items()):
                 results[name] = {**old, **summarise(old["episodes"], tasks)}
                 continue
         used = demo_seeds(ckpt)
@@ -184,7 +184,8 @@ def evaluate(checkpoints: list[Path], tasks: list[str], episodes: int, seed: int
             _init_worker()
             for job in jobs:
                 rows.append(run_job(job))
-                bar and bar.update(1)
+                if bar is not None:
+                    bar.update(1)
         else:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -193,14 +194,15 @@ def evaluate(checkpoints: list[Path], tasks: list[str], episodes: int, seed: int
                                      initializer=_init_worker) as pool:
                 for fut in as_completed([pool.submit(run_job, job) for job in jobs]):
                     rows.append(fut.result())
-                    bar and bar.update(1)
+                    if bar is not None:
+                        bar.update(1)
     finally:
         if bar is not None:
             bar.close()
     for ckpt in pending:
         name = Path(ckpt).resolve().name
         mine = sorted((r for r in rows if r["checkpoint"] == name), key=lambda r: (tasks.index(r["task"]), r["seed"]))
-        summary = {"checkpoint": name, "weights_sha256": _weights_sha256(ckpt), **settings,
+        summary = {"checkpoint": name, "weights_sha256": digests[name], **settings,
                    **summarise(mine, tasks),
                    "episodes": [{key: r[key] for key in ("task", "seed", "success", "steps", "end_reason",
                                                           "protective_stop", "holds", "wall_s")} for r in mine],

@@ -175,28 +175,24 @@ def run_episodes(cfg, *, task_name: str, condition: str, episodes: int, seed: in
 
 def _ur5_episode(cfg, parts, task, condition, seed, folder, max_steps, operator, trial, bar, label):
     """One episode on a real arm: the scene is the real one, ``success`` stays for the operator."""
-    from reconvla_ur5.control.build import make_arm, make_loop, open_ur5
-    from reconvla_ur5.control.records import EpisodeWriter
+    from reconvla_ur5.control.build import make_arm, open_ur5
+    from reconvla_ur5.control.episode import run_episode
 
     backend, cameras = open_ur5(cfg)
-    arm = make_arm(cfg, backend)
-    loop = make_loop(cfg, arm, cameras, *parts, operator)
-    operator.begin_trial(**trial, task=task.name, condition=condition, mode=cfg.reliability.mode,
-                         k=cfg.reliability.k, seed=seed, folder=folder, arm=arm, twin=None)
-    operator.subscribe(bar)
-    writer = EpisodeWriter(folder)
-    try:
-        result = loop.run_episode(task.instruction, seed=seed, max_steps=max_steps, writer=writer,
-                                  meta={"task": task.name, "condition": condition})
-    finally:
-        operator.unsubscribe(bar)
-        writer.close()
-        for cam in cameras.values():
-            cam.stop()
+    connected = [True]
+
+    def disconnect_then_label(result) -> None:  # the operator may take a while to judge
         backend.disconnect()
-    label(result)
-    writer.finish(result)
-    return result
+        connected[0] = False
+        label(result)
+
+    try:
+        return run_episode(cfg, make_arm(cfg, backend), cameras, parts, task, condition, seed, folder,
+                           max_steps=max_steps, operator=operator, trial=trial, observers=(bar,),
+                           before_finish=disconnect_then_label)
+    finally:
+        if connected[0]:
+            backend.disconnect()
 
 
 def describe(summary: dict) -> str:
