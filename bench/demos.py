@@ -23,9 +23,10 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from reconvla_ur5.sim.episode import TaskEnv  # noqa: E402
-from reconvla_ur5.sim.record_demos import record, run_expert_episode  # noqa: E402
-from reconvla_ur5.sim.tasks import demonstrated_task_names, load_task  # noqa: E402
+from reconvla_ur5.control.config import load_config  # noqa: E402
+from reconvla_ur5.envs.task_env import TaskEnv  # noqa: E402
+from reconvla_ur5.envs.demos import record, run_expert_episode  # noqa: E402
+from reconvla_ur5.envs.tasks import demonstrated_task_names, load_task  # noqa: E402
 
 
 def _episodes(env: TaskEnv, tasks, episodes: int, render: bool) -> tuple[float, int]:
@@ -44,7 +45,7 @@ def main() -> None:
     tasks = [load_task(n) for n in demonstrated_task_names()]
     n = args.episodes * len(tasks)
     load0 = os.getloadavg()[0]
-    env = TaskEnv()
+    env = TaskEnv(load_config())
     rows = []
     try:
         for label, render in (("expert on the twin, no cameras", False), ("+ both cameras rendered", True)):
@@ -54,7 +55,7 @@ def main() -> None:
         env.close()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        summary = record(tasks, "standard", args.episodes, 0, Path(tmp) / "bench", log=lambda m: None)
+        summary = record(load_config(), tasks, "standard", args.episodes, 0, Path(tmp) / "bench", log=lambda m: None)
         rows.append(("+ LeRobotDataset writing (record-demos)", time.perf_counter() - t0, summary["recorded_frames"]))
     load1 = os.getloadavg()[0]
 

@@ -30,13 +30,13 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from reconvla_ur5.control.build import make_arm  # noqa: E402
+from reconvla_ur5.robot.arm import make_arm  # noqa: E402
 from reconvla_ur5.control.config import load_config  # noqa: E402
 from reconvla_ur5.reliability.cqr import CQR, features  # noqa: E402
 from reconvla_ur5.reliability.selection import select  # noqa: E402
 from reconvla_ur5.reliability.smd import SMD  # noqa: E402
-from reconvla_ur5.robot.state import state_from_tcp_pose, target_from_action  # noqa: E402
-from reconvla_ur5.sim.twin import Twin  # noqa: E402
+from reconvla_ur5.conventions import state_from_tcp_pose, target_from_action  # noqa: E402
+from reconvla_ur5.twin.twin import Twin  # noqa: E402
 
 K, CHUNK = 10, 8
 

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from reconvla_ur5.reliability import CQR, SMD, features, select, smd_threshold_quantile
-from reconvla_ur5.reliability.demo import heteroscedastic_data
+from reconvla_ur5.reliability.synthetic import heteroscedastic_data
 
 K, L, STATE_DIM = 10, 1024, 8
 

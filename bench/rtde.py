@@ -34,13 +34,14 @@ from pathlib import Path
 
 import numpy as np
 
-from reconvla_ur5.sim.rtde_server.testing import free_loopback_host, start_twin_server
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test harness: tests/support
+from support.twin_server import client_command, free_loopback_host, start_twin_server
 
 CLIENT_TIMEOUT_S = 120.0
 
 
 def _client(scenario: str, host: str, *args: str) -> dict:
-    cmd = [sys.executable, "-m", "reconvla_ur5.sim.rtde_server.clients", scenario, "--host", host, *args]
+    cmd = client_command(scenario, host, *args)
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=CLIENT_TIMEOUT_S)
     if done.returncode != 0:
         raise RuntimeError(f"{scenario} failed:\n{done.stdout}\n{done.stderr}")
@@ -88,9 +89,9 @@ def tick_cost_us(ticks: int = 2000) -> float:
     """Mean cost (µs) of a controller tick serving ur_rtde's receive and control recipes."""
     import time
 
-    from reconvla_ur5.sim.rtde_server.control_box import ControlBox, Session
-    from reconvla_ur5.sim.rtde_server.twin_port import TwinPort
-    from reconvla_ur5.sim.twin import Twin
+    from reconvla_ur5.twin.server.control_box import ControlBox, Session
+    from reconvla_ur5.twin.server.twin_port import TwinPort
+    from reconvla_ur5.twin.twin import Twin
 
     with Twin(clock="sim") as twin:
         box = ControlBox(TwinPort(twin))

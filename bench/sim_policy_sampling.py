@@ -28,7 +28,8 @@ import torch  # noqa: E402
 
 from reconvla_ur5.policy.compact import CompactFlowPolicy  # noqa: E402
 from reconvla_ur5.policy.protocol import Observation  # noqa: E402
-from reconvla_ur5.sim.episode import TaskEnv  # noqa: E402
+from reconvla_ur5.control.config import load_config  # noqa: E402
+from reconvla_ur5.envs.task_env import TaskEnv  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -43,7 +44,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--out", type=Path, default=REPO / "docs" / "bench-sim-policy-sampling.md")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    env = TaskEnv()
+    env = TaskEnv(load_config())
     obs = env.reset("wipes_near_red_cup", "standard", 1000)
     observation = Observation(obs.images, obs.state, env.instruction)
     env.close()

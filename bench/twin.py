@@ -24,8 +24,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from reconvla_ur5.sim.scene import CAMERAS, ObjectSpec, SceneOptions, build_scene  # noqa: E402
-from reconvla_ur5.sim.twin import Twin  # noqa: E402
+from reconvla_ur5.twin.scene import CAMERAS, ObjectSpec, SceneOptions, build_scene  # noqa: E402
+from reconvla_ur5.twin.twin import Twin  # noqa: E402
 
 # Four tabletop objects, as a task scene has.
 OBJECTS = [

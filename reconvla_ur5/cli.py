@@ -1,6 +1,6 @@
 """``reconvla-ur5``: one console script, one sub-command per job.
 
-Each sub-command lives in the module that does the work; this file only maps names to
+Each sub-command is a thin module of :mod:`reconvla_ur5.jobs`; this file only maps names to
 ``module:function`` and imports lazily, so ``reconvla-ur5 --help`` stays fast and a job
 never pays for another job's imports. Each target takes ``argv`` (a list of strings) and
 returns an exit code.
@@ -12,22 +12,22 @@ import importlib
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("reconvla_ur5.control.demo:main",
+    "demo": ("reconvla_ur5.jobs.demo:main",
              "one episode on the twin with the shipped sim policy, in cqr mode"),
-    "run": ("reconvla_ur5.control.run:main", "run episodes on the twin or a UR5"),
-    "record-demos": ("reconvla_ur5.sim.record_demos:main",
+    "run": ("reconvla_ur5.jobs.run:main", "run episodes on the twin or a UR5"),
+    "record-demos": ("reconvla_ur5.jobs.record_demos:main",
                      "record scripted-expert demonstrations on the twin"),
-    "train-policy": ("reconvla_ur5.policy.train:main", "train the compact sim policy"),
-    "evaluate-policy": ("reconvla_ur5.campaign.policy_eval:main",
+    "train-policy": ("reconvla_ur5.jobs.train_policy:main", "train the compact sim policy"),
+    "evaluate-policy": ("reconvla_ur5.jobs.evaluate_policy:main",
                         "closed-loop success of policy checkpoints on the twin; keep the best"),
-    "twin-server": ("reconvla_ur5.sim.rtde_server:main",
+    "twin-server": ("reconvla_ur5.jobs.twin_server:main",
                     "serve the twin over RTDE, dashboard and script ports"),
-    "calibrate": ("reconvla_ur5.calibration.cli:main",
+    "calibrate": ("reconvla_ur5.jobs.calibrate:main",
                   "calibrate cqr (quantile model + conformal offset) or smd (statistics + threshold)"),
-    "stats-demo": ("reconvla_ur5.reliability.demo:main",
+    "stats-demo": ("reconvla_ur5.jobs.stats_demo:main",
                    "CQR and SMD on synthetic data with known answers"),
-    "campaign": ("reconvla_ur5.campaign.runner:main", "run a trial campaign (spec file) on the twin, resumable"),
-    "report": ("reconvla_ur5.campaign.report:main", "tables and plots of a campaign folder"),
+    "campaign": ("reconvla_ur5.jobs.campaign:main", "run a trial campaign (spec file) on the twin, resumable"),
+    "report": ("reconvla_ur5.jobs.report:main", "tables and plots of a campaign folder"),
 }
 
 

@@ -1,12 +1,13 @@
 """Reading and writing the project's data files (TOML configuration, JSON records).
 
-One place for the two rules of DESIGN.md's "What bad input gets": a file that is missing or
+One place for the two rules of docs/conventions.md's "What bad input gets": a file that is missing or
 malformed is a one-line ``ValueError`` naming it, and a file is written through a temporary
 name and renamed, so a reader never sees half of it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -66,3 +67,15 @@ def write_json_atomic(path: str | Path, data, *, indent: int = 2, durable: bool 
         finally:
             os.close(dir_fd)
     return path
+
+
+def sha256_file(path: str | Path) -> str | None:
+    """The file's sha256 (hex), read in blocks; ``None`` when there is no such file."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -1,4 +1,4 @@
-"""Shared test set-up: one torch thread (2-core machines; see DESIGN.md), headless GL, and a
+"""Shared test set-up: one torch thread (2-core machines; see docs/conventions.md), headless GL, and a
 check that no test leaves the process real-time."""
 
 import os

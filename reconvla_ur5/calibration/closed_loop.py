@@ -21,7 +21,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede th
 
 import numpy as np  # noqa: E402
 
-from reconvla_ur5.policy.protocol import ACTION_DIM, Observation, Policy  # noqa: E402
+from reconvla_ur5.conventions import ACTION_DIM  # noqa: E402
+from reconvla_ur5.policy.protocol import Observation, Policy  # noqa: E402
 
 from .cqr import DTau, frame_generator  # noqa: E402
 
@@ -40,14 +41,15 @@ def collect_closed_loop(policy: Policy, tasks: Sequence[str], condition: str, la
     one summary per rollout (task, layout seed, noise seed, steps, success, end).
     """
     from reconvla_ur5.robot.arm import RobotFault
-    from reconvla_ur5.robot.state import action_from_target
-    from reconvla_ur5.sim.episode import TaskEnv
-    from reconvla_ur5.sim.expert import ScriptedExpert
-    from reconvla_ur5.sim.tasks import load_task
+    from reconvla_ur5.conventions import action_from_target
+    from reconvla_ur5.control.config import load_config
+    from reconvla_ur5.envs.task_env import TaskEnv
+    from reconvla_ur5.envs.expert import ScriptedExpert
+    from reconvla_ur5.envs.tasks import load_task
 
     if min(int(layouts), int(n_seeds)) < 1:
         raise ValueError(f"--episodes and --seeds must be positive; got {layouts}, {n_seeds}")
-    env = TaskEnv()
+    env = TaskEnv(load_config())
     lat, act, gt, ep, fr, sd = [], [], [], [], [], []
     rollouts: list[dict] = []
     try:

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from reconvla_ur5.policy.protocol import ACTION_DIM, Observation, Policy
+from reconvla_ur5.conventions import ACTION_DIM, CAMERAS
+from reconvla_ur5.policy.protocol import Observation, Policy
 from reconvla_ur5.reliability.cqr import CQR, features, variant_target
 from reconvla_ur5.reliability.metrics import wilson_interval
 from reconvla_ur5.reliability.split import split_by_episode
@@ -39,7 +40,7 @@ REPORT_MD = "coverage.md"
 class DemoStep:
     """One demonstration frame: what the policy saw and what the expert did.
 
-    ``action_gt`` is the recorded 7-D action at this step (DESIGN.md convention).
+    ``action_gt`` is the recorded 7-D action at this step (``reconvla_ur5.conventions``).
     """
 
     episode: int
@@ -304,3 +305,38 @@ def write_artifact(out: Path, model: CQR, report: dict) -> Path:
         (tmp / REPORT_JSON).write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
         (tmp / REPORT_MD).write_text(report_markdown(report))
     return Path(out)
+
+
+def policy_inputs(policy) -> tuple[tuple[str, ...], int | None]:
+    """Cameras the policy reads and the frame size to decode to (None: native size)."""
+    config = getattr(policy, "config", None)
+    cameras = tuple(getattr(config, "cameras", CAMERAS))
+    return cameras, getattr(config, "image_size", None)
+
+
+def native_image_size(dataset: Path, camera: str) -> int:
+    info = dataset / "meta" / "info.json"
+    try:
+        shape = json.loads(info.read_text())["features"][f"observation.images.{camera}"]["shape"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"{info}: cannot read the shape of feature "
+                         f"'observation.images.{camera}' ({exc!r})") from None
+    return int(shape[0])
+
+
+def selected_rows(demos, stride: int, max_episodes: int | None) -> np.ndarray:
+    """Dataset rows used for D_τ: every ``stride``-th frame of the first ``max_episodes``."""
+    keep = np.unique(demos.episode_index)[:max_episodes]
+    return np.flatnonzero(np.isin(demos.episode_index, keep) & (demos.frame_index % stride == 0))
+
+
+def demo_steps(demos, cameras: tuple[str, ...], stride: int, max_episodes: int | None):
+    """The selected demonstration frames as :class:`DemoStep` s, in dataset order."""
+    from reconvla_ur5.policy.protocol import Observation
+
+    for i in selected_rows(demos, stride, max_episodes):
+        ep, fr = int(demos.episode_index[i]), int(demos.frame_index[i])
+        obs = Observation(images={c: demos.images[c][i] for c in cameras},
+                          state=demos.state[i].astype(np.float64),
+                          instruction=demos.tasks[int(demos.task_index[i])])
+        yield DemoStep(ep, fr, obs, demos.action[i])

@@ -2,7 +2,7 @@
 
 μ and Σ (unbiased) come from the demonstration set's ``observation.state`` (8-D
 ``[x, y, z, qx, qy, qz, qw, grip]``, the quaternion sign fixed as
-``robot.state`` does). The halt threshold ``t_s`` is either
+``conventions`` does). The halt threshold ``t_s`` is either
 
 - ``quantile``: the γ-quantile (default 0.99) of calibration distances — the states of
   held-out demonstration episodes (μ, Σ then come from the other episodes only), of another
@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reconvla_ur5.robot.state import state_from_tcp_pose
+from reconvla_ur5.conventions import state_from_tcp_pose
 from reconvla_ur5.reliability.smd import SMD, YoudenResult, smd_threshold_quantile, youden_threshold
 from reconvla_ur5.reliability.split import split_by_episode
 

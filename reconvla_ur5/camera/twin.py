@@ -11,6 +11,7 @@ from typing import Callable
 import numpy as np
 
 from reconvla_ur5.camera.base import Frame
+from reconvla_ur5.conventions import CAMERAS
 
 
 class RenderedCamera:
@@ -37,6 +38,6 @@ class RenderedCamera:
         return frame
 
 
-def twin_cameras(twin, names=("scene", "wrist")) -> dict[str, RenderedCamera]:
+def twin_cameras(twin, names=CAMERAS) -> dict[str, RenderedCamera]:
     """The twin's named cameras, stamped on its receive-interface timestamp."""
     return {n: RenderedCamera(n, twin.render, twin.receive.getTimestamp) for n in names}

@@ -24,11 +24,9 @@ Tables (the paper's layout; which ones come from the spec's ``tables``, or ``--t
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import math
-import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 
@@ -456,19 +454,3 @@ def build_report(root: Path, out: Path | None = None, tables: tuple[str, ...] | 
             (tmp / name).write_text(text)
         (tmp / "report.md").write_text("\n".join(md))
     return out
-
-
-def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="reconvla-ur5 report", description=__doc__.split("\n\n")[0])
-    parser.add_argument("dir", type=Path, help="campaign folder (`reconvla-ur5 campaign --out DIR`)")
-    parser.add_argument("--out", type=Path, help="report folder (default DIR/report)")
-    parser.add_argument("--tables", help=f"comma-separated subset of {','.join(TABLES)} (default: the spec's)")
-    args = parser.parse_args(argv)
-    tables = tuple(t.strip() for t in args.tables.split(",") if t.strip()) if args.tables else None
-    try:
-        out = build_report(args.dir, args.out, tables)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"reconvla-ur5 report: {err}", file=sys.stderr)
-        return 2
-    print(f"report: {out / 'report.md'}")
-    return 0

@@ -15,7 +15,6 @@ seed. ``--workers N`` runs trials in N processes (one torch thread each).
 
 from __future__ import annotations
 
-import argparse
 import ctypes
 import hashlib
 import json
@@ -29,11 +28,12 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from reconvla_ur5.campaign.spec import CampaignSpec, Cell, load_spec, trial_seed  # noqa: E402
+from reconvla_ur5.campaign.spec import CampaignSpec, Cell, trial_seed  # noqa: E402
 from reconvla_ur5.campaign.store import CampaignStore, trial_name  # noqa: E402
+from reconvla_ur5.conventions import STATE_DIM  # noqa: E402
 
 SCORES_JSON = "scores.json"
-STATE_WIDTH = 8  # DESIGN.md: [x, y, z, qx, qy, qz, qw, grip]
+
 
 
 # ----------------------------------------------------------------------- configuration
@@ -103,9 +103,9 @@ def check_artifacts(spec: CampaignSpec) -> dict:
             raise ValueError(f"{base.reliability.cqr / 'cqr.json'}: feature width {cqr.feature_width} does not "
                              f"match the policy's latent width {latent} + 7 = {latent + 7} "
                              f"({base.policy.checkpoint}); recalibrate with `reconvla-ur5 calibrate cqr`")
-        if smd is not None and smd.width != STATE_WIDTH:
+        if smd is not None and smd.width != STATE_DIM:
             raise ValueError(f"{base.reliability.smd / 'smd.json'}: width {smd.width}; the loop's state is "
-                             f"{STATE_WIDTH}-D [x, y, z, qx, qy, qz, qw, grip]")
+                             f"{STATE_DIM}-D [x, y, z, qx, qy, qz, qw, grip]")
     for name, folder in spec.scorers.items():
         for f in ("cqr.json", "cqr.safetensors"):
             if not (folder / f).is_file():
@@ -139,7 +139,7 @@ class _Worker:
         from reconvla_ur5.control.build import load_policy
         from reconvla_ur5.reliability.cqr import CQR
 
-        torch.set_num_threads(1)  # tiny models on shared CPUs: threads contend (DESIGN.md)
+        torch.set_num_threads(1)  # tiny models on shared CPUs: threads contend (docs/conventions.md)
         self.spec_json = spec_json
         self.base = base_config(spec_json)
         self.policy = load_policy(self.base)
@@ -210,12 +210,12 @@ def run_trial(job: dict, operator=None) -> tuple[dict, str]:
     Writes the in-progress marker first, so a trial that dies leaves it behind."""
     from reconvla_ur5.control.build import load_reliability
     from reconvla_ur5.control.episode import run_twin_episode
-    from reconvla_ur5.control.operator import OperatorChannel
+    from reconvla_ur5.control.operator import OperatorChannel, TrialPlace
     from reconvla_ur5.control.records import EVENT_SMD_HALT
     from reconvla_ur5.files import write_json_atomic
     from reconvla_ur5.reliability.cqr import features
-    from reconvla_ur5.sim.episode import TaskEnv
-    from reconvla_ur5.sim.tasks import load_task
+    from reconvla_ur5.envs.task_env import TaskEnv
+    from reconvla_ur5.envs.tasks import load_task
 
     w = _WORKER
     store = CampaignStore(job["root"])
@@ -241,13 +241,12 @@ def run_trial(job: dict, operator=None) -> tuple[dict, str]:
         for n, model in w.scorers.items():
             variant_steps[n].append(float(model.score(x, nonfinite="nan")[0]))
 
-    if w.scorers:
-        operator.subscribe_decisions(score_variants)
     env = TaskEnv(cfg)
     try:
         result = run_twin_episode(cfg, env, (policy, cqr, smd, threshold), task, cell.condition, job["seed"],
                                   staged, max_steps=job["max_steps"], operator=operator,
-                                  trial={"index": job["index"], "total": job["trials"], "name": name})
+                                  trial=TrialPlace(index=job["index"], total=job["trials"], name=name),
+                                  decision_observers=(score_variants,) if w.scorers else ())
     finally:
         env.close()
     halt_zone = None
@@ -408,32 +407,3 @@ def describe(spec: CampaignSpec, rows: list[dict]) -> str:
         ok = sum(bool(r["success"]) for r in mine)
         lines.append(f"  {cell.id}: {ok}/{len(mine)} successful")
     return "\n".join(lines)
-
-
-def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="reconvla-ur5 campaign", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--spec", type=Path, required=True, help="campaign spec (TOML; campaigns/*.toml)")
-    parser.add_argument("--out", type=Path, required=True, help="campaign folder")
-    parser.add_argument("--resume", action="store_true", help="continue the campaign in --out")
-    parser.add_argument("--workers", type=int, default=1, help="trials in parallel (processes)")
-    parser.add_argument("--trials-per-cell", type=int, help="override the spec's trials (a reduced campaign)")
-    parser.add_argument("--quiet", action="store_true", help="no progress display")
-    from reconvla_ur5.panel.cli import add_panel_arguments, check_panel_arguments, serve_campaign
-
-    add_panel_arguments(parser, labels=False)
-    args = parser.parse_args(argv)
-    try:
-        if args.panel:
-            check_panel_arguments(args)  # a bad bind is refused before anything loads or binds
-        spec = load_spec(args.spec)
-        if args.trials_per_cell is not None:
-            spec = spec.with_trials(args.trials_per_cell)
-        if args.panel:
-            return serve_campaign(args, spec, run_campaign, describe)
-        rows = run_campaign(spec, args.out, resume=args.resume, workers=args.workers, progress=not args.quiet)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"reconvla-ur5 campaign: {err}", file=sys.stderr)
-        return 2
-    print(describe(spec, rows))
-    print(f"results: {args.out}  (report: reconvla-ur5 report {args.out})")
-    return 0

@@ -142,8 +142,8 @@ def _axis(where: str, grid: dict, name: str, kind, choices=None) -> list:
 def load_spec(path: str | Path) -> CampaignSpec:
     """Read and validate a spec file; any problem is a one-line ``ValueError`` naming the
     file and the key."""
-    from reconvla_ur5.sim.conditions import load_condition
-    from reconvla_ur5.sim.tasks import task_names
+    from reconvla_ur5.envs.conditions import load_condition
+    from reconvla_ur5.envs.tasks import task_names
 
     path = Path(path)
     where = str(path)

@@ -11,11 +11,9 @@ from pathlib import Path
 
 from reconvla_ur5.camera.opencv import OpenCVCamera
 from reconvla_ur5.control.config import LoopConfig
-from reconvla_ur5.control.loop import ControlLoop
+from reconvla_ur5.control.loop import ControlLoop, Reliability
 from reconvla_ur5.control.operator import OperatorChannel
 from reconvla_ur5.robot.arm import Arm
-from reconvla_ur5.robot.kinematics import Kinematics
-from reconvla_ur5.robot.safety import SafetyLayer
 
 FIRST_FRAME_TIMEOUT_S = 5.0
 CALIBRATE_HINT = "produce it with `reconvla-ur5 calibrate` (docs/calibration-guide.md)"
@@ -71,11 +69,6 @@ def load_policy(cfg: LoopConfig):
     return Pi0Adapter.from_checkpoint(p.checkpoint)
 
 
-def make_arm(cfg: LoopConfig, backend) -> Arm:
-    """The backend behind the configured kinematics, safety layer and servo stream."""
-    k = cfg.kinematics
-    kin = Kinematics(tool_frame=k.tool_frame, base_frame=k.base_frame, tool_offset=k.tcp_offset)
-    return Arm(backend, SafetyLayer(cfg.safety, kin), cfg.servo)
 
 
 def open_ur5(cfg: LoopConfig):
@@ -107,8 +100,17 @@ def open_ur5(cfg: LoopConfig):
     return backend, cameras
 
 
+def open_cell(cfg: LoopConfig):
+    """Where the configured robot's episodes run: the twin's scenes or a real arm."""
+    from reconvla_ur5.control.episode import TwinCell, UR5Cell
+
+    return TwinCell(cfg) if cfg.robot.kind == "twin" else UR5Cell(cfg)
+
+
 def make_loop(cfg: LoopConfig, arm: Arm, cameras: dict, policy, cqr, smd, threshold,
               operator: OperatorChannel | None = None) -> ControlLoop:
+    """The loop on ``arm`` with the configured mode, K and gate, and the artifacts
+    :func:`load_reliability` returned."""
     r = cfg.reliability
-    return ControlLoop(arm, cameras, policy, mode=r.mode, k=r.k, cqr=cqr, smd=smd, smd_threshold=threshold,
-                       gate_enabled=r.smd_gate, timing=cfg.loop, operator=operator)
+    reliability = Reliability(mode=r.mode, k=r.k, cqr=cqr, smd=smd, smd_threshold=threshold, gate_enabled=r.smd_gate)
+    return ControlLoop(arm, cameras, policy, reliability, timing=cfg.loop, operator=operator)

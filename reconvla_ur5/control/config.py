@@ -4,7 +4,8 @@ Sections (every key optional; defaults are the dataclasses below)::
 
     [robot]        kind = "twin" | "ur5", host, rtde_frequency_hz, rtde_rt_priority
     [servo]        rate_hz (125 CB / 500 e-series), lookahead_s, gain, ... (robot.arm.ServoConfig)
-    [kinematics]   base_frame, tool_frame, tcp_offset (x, y, z, rx, ry, rz in the tool frame)
+    [kinematics]   base_frame, tool_frame, tcp_offset (x, y, z, rx, ry, rz in the tool frame;
+                   robot.kinematics.KinematicsConfig)
     [safety]       mode = "enforce" | "observe", clamps and zone thresholds (robot.safety.SafetyConfig)
     [policy]       kind = "compact" | "pi0", checkpoint (folder)
     [reliability]  mode = "default" | "random" | "mean" | "cqr", k, cqr (folder), smd (folder),
@@ -25,9 +26,11 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from reconvla_ur5.conventions import CAMERAS
 from reconvla_ur5.files import read_toml
 from reconvla_ur5.reliability.selection import MODES as SELECTION_MODES
 from reconvla_ur5.robot.arm import ServoConfig
+from reconvla_ur5.robot.kinematics import KinematicsConfig
 from reconvla_ur5.robot.safety import Envelope, SafetyConfig
 
 ROBOT_KINDS = ("twin", "ur5")
@@ -51,13 +54,6 @@ class RobotConfig:
     rtde_rt_priority: int = -1
 
 
-@dataclass(frozen=True)
-class KinematicsConfig:
-    """Frames the controller reports in (UR's ``base``) and the TCP offset from ``tool0``."""
-
-    base_frame: str = "base"
-    tool_frame: str = "tool0"
-    tcp_offset: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -95,7 +91,7 @@ class LoopTiming:
     max_hold_steps: int = 50
     on_halt: str = "abort"
     halt_timeout_s: float = 0.0
-    cameras: tuple[str, ...] = ("scene", "wrist")
+    cameras: tuple[str, ...] = CAMERAS
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 
 :func:`run_episode` runs the loop on any arm and cameras and writes every step to ``folder``
 (``steps.jsonl``, then ``episode.json``). :func:`run_twin_episode` is it on the twin: the
-scene comes from ``(task, condition, seed)`` (``sim.episode.TaskEnv``), the task's success
+scene comes from ``(task, condition, seed)`` (``envs.task_env.TaskEnv``), the task's success
 predicate ends the episode, and the task's verdict on the final poses is its ``success``.
 """
 
@@ -12,29 +12,38 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
+from reconvla_ur5.control.operator import OperatorChannel, SceneView, Trial, TrialPlace
+
 
 def run_episode(cfg, arm, cameras: dict, parts, task, condition: str, seed: int, folder: Path, *,
-                max_steps: int | None = None, operator=None, trial: dict | None = None, observers: tuple = (),
-                done: Callable[[], bool] | None = None, twin=None, before_finish: Callable | None = None):
+                max_steps: int | None = None, operator: OperatorChannel | None = None,
+                trial: TrialPlace | None = None, observers: tuple = (), decision_observers: tuple = (),
+                done: Callable[[], bool] | None = None, twin: SceneView | None = None,
+                before_finish: Callable | None = None):
     """Run one episode of ``task`` on ``arm`` with ``cameras`` (stopped at the end) and return
     its ``EpisodeResult``.
 
     ``parts`` is ``(policy, cqr, smd, threshold)`` as ``control.build`` loads them;
-    ``operator`` the channel a panel or the caller watches (``trial`` is announced on it);
-    ``observers`` subscribe to the steps for this episode only; ``done`` ends it early;
+    ``operator`` the channel a panel or the caller watches: the episode is announced on it as a
+    ``Trial`` at ``trial``'s place in the run (first of one, named after ``folder``, when not
+    given), with ``arm`` and the ``twin``'s scene (``None`` on a real cell);
+    ``observers`` subscribe to the steps and ``decision_observers`` to the decisions, for this
+    episode only; ``done`` ends it early;
     ``before_finish(result)`` runs before ``episode.json`` is written (a verdict, a label).
     """
     from reconvla_ur5.control.build import make_loop
-    from reconvla_ur5.control.operator import OperatorChannel
     from reconvla_ur5.control.records import EpisodeWriter
 
     operator = operator if operator is not None else OperatorChannel()
     loop = make_loop(cfg, arm, cameras, *parts, operator)
-    operator.begin_trial(**{**(trial or {}), "task": task.name, "condition": condition,
-                            "mode": cfg.reliability.mode, "k": cfg.reliability.k, "seed": seed,
-                            "folder": folder, "arm": arm, "twin": twin})
+    place = trial or TrialPlace(index=0, total=1, name=folder.name)
+    operator.begin_trial(Trial(name=place.name, index=place.index, total=place.total, task=task.name,
+                               condition=condition, mode=cfg.reliability.mode, k=cfg.reliability.k, seed=seed,
+                               folder=folder, next_setup=place.next_setup), arm=arm, scene=twin)
     for obs in observers:
         operator.subscribe(obs)
+    for obs in decision_observers:
+        operator.subscribe_decisions(obs)
     writer = EpisodeWriter(folder)
     try:
         result = loop.run_episode(task.instruction, seed=seed, max_steps=max_steps or task.max_steps,
@@ -42,6 +51,8 @@ def run_episode(cfg, arm, cameras: dict, parts, task, condition: str, seed: int,
     finally:
         for obs in observers:
             operator.unsubscribe(obs)
+        for obs in decision_observers:
+            operator.unsubscribe_decisions(obs)
         writer.close()
         for cam in cameras.values():
             cam.stop()
@@ -72,3 +83,132 @@ def run_twin_episode(cfg, env, parts, task, condition: str, seed: int, folder: P
 
     return run_episode(cfg, env.arm, twin_cameras(env.twin, cfg.loop.cameras), parts, task, condition, seed,
                        folder, done=env.success, twin=env.twin, before_finish=verdict, **kwargs)
+
+
+SUMMARY_FIELDS = ("task, condition, mode, seed, success, halted_by_smd, protective_stop, steps, end_reason, "
+                  "halts, holds, smd_gate, safety_mode, scores.{cqr_chosen,cqr_min,smd}.{max,mean,final}, "
+                  "operator_label.{success,note,labelled_at} (panel)")
+
+
+class TwinCell:
+    """Episodes on the twin: a fresh seeded scene each (``TaskEnv``), judged by the task."""
+
+    def __init__(self, cfg):
+        from reconvla_ur5.envs.task_env import TaskEnv
+
+        self.cfg, self.env = cfg, TaskEnv(cfg)
+
+    def run(self, parts, task, condition: str, seed: int, folder: Path, **kwargs):
+        return run_twin_episode(self.cfg, self.env, parts, task, condition, seed, folder, **kwargs)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class UR5Cell:
+    """Episodes on a real arm: the scene is the real one, ``success`` stays for the operator.
+    The controller and cameras are opened per episode and released before the operator
+    labels it (that may take a while)."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+
+    def run(self, parts, task, condition: str, seed: int, folder: Path, *, before_finish=None, **kwargs):
+        from reconvla_ur5.control.build import open_ur5
+        from reconvla_ur5.robot.arm import make_arm
+
+        backend, cameras = open_ur5(self.cfg)
+        connected = [True]
+
+        def disconnect_then_finish(result) -> None:
+            backend.disconnect()
+            connected[0] = False
+            if before_finish is not None:
+                before_finish(result)
+
+        try:
+            return run_episode(self.cfg, make_arm(self.cfg, backend), cameras, parts, task, condition, seed, folder,
+                               before_finish=disconnect_then_finish, **kwargs)
+        finally:
+            if connected[0]:
+                backend.disconnect()
+
+    def close(self) -> None:
+        pass
+
+
+def run_episodes(cfg, *, task_name: str, condition: str, episodes: int, seed: int, out: Path,
+                 max_steps: int | None = None, command: str = "run", operator: OperatorChannel | None = None,
+                 progress: Callable | None = None) -> dict:
+    """Run the episodes and write ``summary.json`` (atomically, after every episode); returns
+    the summary.
+
+    ``operator`` (an ``OperatorChannel``) lets a panel or the command line watch the steps and
+    answer SMD halts; ``progress(name, steps)``, when given, makes a step observer for each
+    episode (with a ``close()``)."""
+    import torch
+
+    from reconvla_ur5.control.build import load_policy, load_reliability, open_cell
+    from reconvla_ur5.envs.tasks import load_task
+    from reconvla_ur5.files import write_json_atomic
+
+    torch.set_num_threads(1)  # tiny models on shared CPUs: threads contend (docs/conventions.md)
+    task = load_task(task_name)
+    steps_limit = max_steps or task.max_steps
+    # Load everything that can be missing before touching the robot.
+    cqr, smd, threshold = load_reliability(cfg)
+    policy = load_policy(cfg)
+    operator = operator if operator is not None else OperatorChannel()
+    summary = {"command": command, "config": cfg.source, "robot": cfg.robot.kind, "safety_mode": cfg.safety.mode,
+               "smd_gate": cfg.reliability.smd_gate, "smd_threshold": threshold, "k": cfg.reliability.k,
+               "fields": SUMMARY_FIELDS, "episodes": []}
+    out.mkdir(parents=True, exist_ok=True)
+    cell = open_cell(cfg)
+    try:
+        for i in range(episodes):
+            if operator.run_aborted:  # a panel's abort ends the run, not just the episode
+                break
+            ep_seed = seed + i
+            name = f"{task.name}-{condition}-{cfg.reliability.mode}-s{ep_seed}"
+            bar = progress(name, steps_limit) if progress is not None else None
+
+            def label(result, name=name):
+                if operator.label_trials:  # the operator judges the trial on the panel before the next one
+                    result.operator_label = operator.wait_for_label(name)
+                    if result.success is None and result.operator_label is not None:
+                        result.success = result.operator_label["success"]
+
+            try:
+                result = cell.run((policy, cqr, smd, threshold), task, condition, ep_seed, out / "episodes" / name,
+                                  max_steps=steps_limit, operator=operator, observers=(bar,) if bar else (),
+                                  trial=TrialPlace(index=i, total=episodes, name=name), before_finish=label)
+            finally:
+                if bar is not None:
+                    bar.close()
+            summary["episodes"].append(result.to_json())
+            write_json_atomic(out / "summary.json", summary)
+    finally:
+        cell.close()
+    return summary
+
+
+def describe(summary: dict) -> str:
+    """A short human summary of the episodes."""
+    lines = []
+    for ep in summary["episodes"]:
+        ok = {True: "success", False: "failure", None: "not judged"}[ep["success"]]
+        lines.append(f"{ep['task']} [{ep['condition']}, {ep['mode']}, seed {ep['seed']}]: {ok} after "
+                     f"{ep['steps']} steps — {ep['end_reason']}")
+        lines.append(f"  SMD halts: {ep['halts']}, holds: {ep['holds']}, protective stop: "
+                     f"{'yes' if ep['protective_stop'] else 'no'}")
+        c, s = ep["ranges"]["cqr_chosen"], ep["ranges"]["smd"]
+        if c[0] is not None:
+            lines.append(f"  CQR bound of the executed candidate: {c[0]:.4f} .. {c[1]:.4f}")
+        if s[0] is not None:
+            thr = summary.get("smd_threshold")
+            lines.append(f"  SMD: {s[0]:.2f} .. {s[1]:.2f}" + (f" (threshold {thr:.2f})" if thr else ""))
+        d = ep["decision_ms"]
+        if d["mean"] is not None:
+            lines.append(f"  per step (decision + servo): mean {d['mean']:.0f} ms, p50 {d['p50']:.0f} ms, "
+                         f"p99 {d['p99']:.0f} ms")
+    return "\n".join(lines)

@@ -23,22 +23,47 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
 
 from reconvla_ur5.control import records as rec
 from reconvla_ur5.control.config import LoopTiming
-from reconvla_ur5.control.operator import ABORT, HALT, PAUSE, RESUME, DecisionView, OperatorChannel
+from reconvla_ur5.control.operator import Answer, DecisionView, LoopStatus, OperatorChannel, Request
 from reconvla_ur5.control.records import EpisodeResult, EpisodeWriter, StepRecord, aggregate
 from reconvla_ur5.control.watchdog import Watchdog
 from reconvla_ur5.policy.protocol import Candidates, Observation, Policy
 from reconvla_ur5.reliability.cqr import features
 from reconvla_ur5.reliability.selection import select
-from reconvla_ur5.robot.arm import Arm, RobotFault, RobotState, Sent
+from reconvla_ur5.robot.arm import Arm, RobotFault, RobotState, Sent, ticks_for_step
 from reconvla_ur5.robot.safety import UnsafeCommand
-from reconvla_ur5.robot.state import state_from_tcp_pose
+from reconvla_ur5.conventions import state_from_tcp_pose
+
+if TYPE_CHECKING:
+    from reconvla_ur5.reliability.cqr import CQR
+    from reconvla_ur5.reliability.smd import SMD
+
+
+@dataclass(frozen=True)
+class Reliability:
+    """The reliability layer as the loop runs it: selection ``mode`` over ``k`` candidates,
+    the CQR model that scores them (required in ``cqr`` mode, recorded in every mode when
+    given), and the SMD statistics with ``smd_threshold`` that make the gate, active when
+    ``gate_enabled``."""
+
+    mode: str
+    k: int
+    cqr: CQR | None = None
+    smd: SMD | None = None
+    smd_threshold: float | None = None
+    gate_enabled: bool = True
+
+    def __post_init__(self):
+        if self.mode == "cqr" and self.cqr is None:
+            raise ValueError("mode 'cqr' needs a calibrated CQR model ([reliability] cqr)")
+        if self.gate_enabled and (self.smd is None or self.smd_threshold is None):
+            raise ValueError("the SMD gate needs SMD statistics and a threshold ([reliability] smd)")
 
 
 @dataclass(frozen=True)
@@ -116,36 +141,20 @@ class _Episode:
             episode_dir=str(self.writer.folder) if self.writer is not None else None)
 
 
-def ticks_for_step(step: int, decision_dt_s: float, rate_hz: float) -> int:
-    """Servo periods of executed action ``step``: the running count is ``floor(n·dt·rate)``,
-    so a 10 Hz decision at 125 Hz alternates 12 and 13 ticks and keeps 0.1 s on average."""
-    per = decision_dt_s * rate_hz
-    return max(1, math.floor((step + 1) * per + 1e-9) - math.floor(step * per + 1e-9))
-
-
 class ControlLoop:
-    """One robot, its cameras, a policy and the reliability layer, run episode by episode.
-
-    ``cqr`` (``CQR`` or None) scores candidates — required in ``cqr`` mode, recorded in every
-    mode when given; ``smd`` (``SMD`` or None) with ``smd_threshold`` is the gate, active when
-    ``gate_enabled``. ``operator`` receives every record and answers SMD halts.
+    """One robot, its cameras, a policy and the :class:`Reliability` layer, run episode by
+    episode with ``timing``. ``operator`` receives every record and decision and answers
+    halts (a private channel when none is given).
     """
 
-    def __init__(self, arm: Arm, cameras: dict, policy: Policy, *, mode: str, k: int, cqr=None,
-                 smd=None, smd_threshold: float | None = None, gate_enabled: bool = True,
+    def __init__(self, arm: Arm, cameras: dict, policy: Policy, reliability: Reliability, *,
                  timing: LoopTiming = LoopTiming(), operator: OperatorChannel | None = None):
-        if mode == "cqr" and cqr is None:
-            raise ValueError("mode 'cqr' needs a calibrated CQR model ([reliability] cqr)")
-        if gate_enabled and (smd is None or smd_threshold is None):
-            raise ValueError("the SMD gate needs SMD statistics and a threshold ([reliability] smd)")
         missing = sorted(set(timing.cameras) - set(cameras))
         if missing:
             raise ValueError(f"cameras {missing} are configured in [loop] cameras but not available "
                              f"(have {sorted(cameras)})")
         self.arm, self.cameras, self.policy = arm, {n: cameras[n] for n in timing.cameras}, policy
-        self.mode, self.k, self.cqr, self.smd = mode, k, cqr, smd
-        self.smd_threshold, self.gate_enabled = smd_threshold, gate_enabled
-        self.timing = timing
+        self.reliability, self.timing = reliability, timing
         self.operator = operator or OperatorChannel()
         self.operator.stop_motion = arm.interrupt
 
@@ -169,16 +178,17 @@ class ControlLoop:
     # ---------------------------------------------------------------- Algorithm 1
     def decide(self, obs: Observation, generator: torch.Generator, rng: np.random.Generator) -> Decision:
         """Sample K candidate chunks in one call, bound each with CQR, select by mode."""
-        cands = self.policy.sample(obs, self.k, generator)
+        rel = self.reliability
+        cands = self.policy.sample(obs, rel.k, generator)
         t0 = time.perf_counter()
         bounds = None
-        if self.cqr is not None:
+        if rel.cqr is not None:
             # Score the action that will execute first (step 0 of each chunk) and its latent;
             # a NaN candidate gets a NaN bound and is never chosen.
-            bounds = self.cqr.score(features(cands.latents[:, 0], cands.actions[:, 0]), nonfinite="nan")
+            bounds = rel.cqr.score(features(cands.latents[:, 0], cands.actions[:, 0]), nonfinite="nan")
         t1 = time.perf_counter()
         try:
-            chunk, index = select(cands.actions, bounds if self.mode == "cqr" else None, self.mode, rng)
+            chunk, index = select(cands.actions, bounds if rel.mode == "cqr" else None, rel.mode, rng)
             refusal = None
         except ValueError as err:
             chunk, index, refusal = None, None, str(err)
@@ -187,12 +197,13 @@ class ControlLoop:
     # ---------------------------------------------------------------- Algorithm 2
     def gate(self, state8: np.ndarray) -> GateResult:
         """Mahalanobis distance of the current state; unsafe above the calibrated threshold."""
+        rel = self.reliability
         t0 = time.perf_counter()
-        if self.smd is None:
+        if rel.smd is None:
             return GateResult(float("nan"), None, False, 0.0)
-        d = self.smd.distance(state8)
-        unsafe = self.gate_enabled and d > self.smd_threshold
-        return GateResult(d, self.smd_threshold, unsafe, time.perf_counter() - t0)
+        d = rel.smd.distance(state8)
+        unsafe = rel.gate_enabled and d > rel.smd_threshold
+        return GateResult(d, rel.smd_threshold, unsafe, time.perf_counter() - t0)
 
     # ---------------------------------------------------------------- the episode
     def _on_watchdog(self) -> None:
@@ -210,7 +221,7 @@ class ControlLoop:
                       Watchdog(self.timing.decision_timeout_s, self._on_watchdog))
         self.policy.reset()
         self._watchdog_error = None
-        self.operator.set_status("running")
+        self.operator.set_status(LoopStatus.RUNNING)
         try:
             self.arm.start()
             ep.watchdog.start()
@@ -243,13 +254,13 @@ class ControlLoop:
                 ep.end_reason += f"; {problem}"
             if self._watchdog_error:
                 ep.end_reason += f"; watchdog halt failed: {self._watchdog_error}"
-            self.operator.set_status("done")
+            self.operator.set_status(LoopStatus.DONE)
         try:
-            ep.protective |= bool(self.arm.receive.isProtectiveStopped())
+            ep.protective |= self.arm.status().protective_stopped
         except Exception:  # a backend that is gone cannot be asked; keep what we saw
             pass
-        result = ep.result(self.mode, seed, meta)
-        result.smd_gate, result.safety_mode = self.gate_enabled, self.arm.safety.config.mode
+        result = ep.result(self.reliability.mode, seed, meta)
+        result.smd_gate, result.safety_mode = self.reliability.gate_enabled, self.arm.safety.config.mode
         return result
 
     def _step(self, step: int, ep: _Episode) -> None:
@@ -261,7 +272,7 @@ class ControlLoop:
             raise _EndEpisode("protective_stop", protective=True)
         if state.emergency_stopped:
             raise _EndEpisode("emergency_stop")
-        r = StepRecord(step=step, robot_time_s=state.timestamp_s, mode=self.mode)
+        r = StepRecord(step=step, robot_time_s=state.timestamp_s, mode=self.reliability.mode)
         if not ep.queue:
             self._observe_and_decide(r, state, ep, t_step)
         g = self.gate(state_from_tcp_pose(state.tcp_pose_base, state.grip))
@@ -336,29 +347,30 @@ class ControlLoop:
         self._emit(r, ep, t_step)
         ep.watchdog.pause()
         answer = self._wait_for_operator(r.detail)
-        if answer != RESUME:
+        if answer != Answer.RESUME:
             raise _EndEpisode(f"halted_by_smd: {r.detail}; operator {answer}", smd_halt=True)
         self.arm.resume()
 
-    def _operator_stop(self, request: str, r: StepRecord, ep: _Episode, t_step: float) -> None:
+    def _operator_stop(self, request: Request, r: StepRecord, ep: _Episode, t_step: float) -> None:
         """A panel asked to halt, pause or abort: stop motion before this step commands any,
         record it; abort ends the episode, halt and pause wait for the operator's answer."""
         self.arm.halt()
         ep.queue.clear()
-        r.event = {HALT: rec.EVENT_OPERATOR_HALT, PAUSE: rec.EVENT_OPERATOR_PAUSE}.get(request, rec.EVENT_OPERATOR_ABORT)
+        r.event = {Request.HALT: rec.EVENT_OPERATOR_HALT, Request.PAUSE: rec.EVENT_OPERATOR_PAUSE,
+                   Request.ABORT: rec.EVENT_OPERATOR_ABORT}[request]
         r.detail = f"operator {request}"
         r.reported = self.arm.read().to_json()
         self._emit(r, ep, t_step)
-        if request == ABORT:
+        if request == Request.ABORT:
             raise _EndEpisode("aborted by the operator")
         ep.watchdog.pause()
         answer = self.operator.wait_for_decision(r.detail, self.timing.halt_timeout_s, keepalive=self.arm.keepalive)
-        if answer != RESUME:
+        if answer != Answer.RESUME:
             raise _EndEpisode(f"operator {request}, then {answer}")
         self.arm.resume()
 
     # ---------------------------------------------------------------- helpers
-    def _wait_for_operator(self, reason: str) -> str:
+    def _wait_for_operator(self, reason: str) -> Answer | str:
         if self.timing.on_halt == "abort":
             return "abort (on_halt = abort)"
         return self.operator.wait_for_decision(reason, self.timing.halt_timeout_s, keepalive=self.arm.keepalive)
@@ -388,7 +400,8 @@ class ControlLoop:
         return total_ms
 
     def _record_fault(self, ep: _Episode, reason: str) -> None:
-        r = StepRecord(step=ep.steps, robot_time_s=float("nan"), mode=self.mode, event=rec.EVENT_FAULT, detail=reason)
+        r = StepRecord(step=ep.steps, robot_time_s=float("nan"), mode=self.reliability.mode, event=rec.EVENT_FAULT,
+                       detail=reason)
         if ep.writer is not None:
             ep.writer.step(r)
         self.operator.publish(r)

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from reconvla_ur5.control.operator import DecisionView, OperatorChannel
+from reconvla_ur5.control.records import StepRecord
 
 
 @dataclass(frozen=True)
@@ -53,7 +54,7 @@ class PanelFeed:
         channel.subscribe(self.on_record)
         channel.subscribe_decisions(self.on_decision)
 
-    def on_record(self, record) -> None:
+    def on_record(self, record: StepRecord) -> None:
         self.records.append((self.version + 1, record))
         self.version += 1
 

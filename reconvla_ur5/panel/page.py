@@ -27,6 +27,7 @@ from collections import deque
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from reconvla_ur5.conventions import CAMERAS
 from reconvla_ur5.panel import protocol as p
 from reconvla_ur5.panel.feed import candidate_paths, series
 from reconvla_ur5.panel.security import token_matches
@@ -46,8 +47,7 @@ HEAVY_PERIOD_S = 0.5
 ZONE_COLOURS = {"safe": "#2f9e44", "warning": "#f08c00", "failure": "#e03131"}
 CHOSEN_RGB = (30, 120, 255)
 OBJECT_MOVE_M, OBJECT_TURN = 5e-4, 2e-3  # smallest object move (m, quaternion component) sent to browsers
-CAMERAS = ("scene", "wrist")
-BASE_LINK_WXYZ = (0.0, 0.0, 0.0, 1.0)  # URDF base_link is UR's Base turned by π about z (sim/constants.py)
+BASE_LINK_WXYZ = (0.0, 0.0, 0.0, 1.0)  # URDF base_link is UR's Base turned by π about z (twin/constants.py)
 HISTORY = 600  # plotted steps (one minute at 10 Hz)
 CLOSE_UP = (np.array([0.04, 0.0, 0.0]), np.array([0.06, -0.32, 0.1]))  # look-at and eye offsets from the TCP (m): from the side
 

@@ -14,7 +14,9 @@ interpreter lock. In this process two panel threads do the hand-over: one sends 
 :class:`~reconvla_ur5.panel.feed.PanelFeed`, the robot's safety state, the trial), the other
 receives the operator's commands and acts on them through the
 :class:`~reconvla_ur5.control.operator.OperatorChannel` — a halt stops the servo stream at
-once; everything else the loop takes at its next step.
+once; everything else the loop takes at its next step. The robot is reached only through the
+announced :class:`~reconvla_ur5.control.operator.TrialView`: the arm's own API
+(``Arm.status``, ``Arm.unlock_protective_stop``) and the twin's scene.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import time
 from collections import deque
 from typing import Callable
 
-from reconvla_ur5.control.operator import OperatorChannel
+from reconvla_ur5.control.operator import OperatorChannel, Request, SceneView, Trial, TrialView
 from reconvla_ur5.panel import protocol as p
 from reconvla_ur5.panel.feed import PanelFeed
 from reconvla_ur5.panel.page import HEAVY_PERIOD_S, run_page
@@ -79,7 +81,7 @@ class Panel:
         self._snapshots = self._commands = None
         self._replies: deque = deque()  # (client_id, title, text, colour), for the next snapshot
         self._cleared = False
-        self._sent = {"version": 0, "decision": 0, "decision_at": 0.0, "twin": None}
+        self._sent = {"version": 0, "decision": 0, "decision_at": 0.0, "scene": None}
         self._protective_since: float | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -197,7 +199,7 @@ class Panel:
         if what in (p.HALT, p.PAUSE):
             if ch.status != "running":
                 raise RuntimeError(f"nothing to {what}: the loop is {ch.status}")
-            ch.request(what)
+            ch.request(Request(what))
             return what.capitalize(), "sent; the loop stops before its next motion command"
         if what == p.ABORT:
             ch.abort_run()
@@ -219,32 +221,26 @@ class Panel:
             self._unlock()
             return "Protective stop unlocked", "the robot may be started again"
         if what == p.LABEL:
-            trial = ch.trial
-            if trial is None:
+            view = ch.trial_view
+            if view is None:
                 raise RuntimeError("no trial to label yet")
             if not self.label_trials:
                 raise RuntimeError("this run does not take outcome labels (real-arm trials do; --label-trials)")
-            if cmd.payload["trial"] != trial["name"]:
-                raise RuntimeError(f"the page showed trial {cmd.payload['trial']}, the loop is at {trial['name']}")
-            ch.label(trial["name"], cmd.payload["success"], cmd.payload["note"])
-            return "Label saved", f"{trial['name']}: {'success' if cmd.payload['success'] else 'failure'}"
+            name = view.trial.name
+            if cmd.payload["trial"] != name:
+                raise RuntimeError(f"the page showed trial {cmd.payload['trial']}, the loop is at {name}")
+            ch.label(name, cmd.payload["success"], cmd.payload["note"])
+            return "Label saved", f"{name}: {'success' if cmd.payload['success'] else 'failure'}"
         raise ValueError(f"unknown panel action {what!r}; valid: {', '.join(p.ACTIONS)}")
 
     def _unlock(self) -> None:
-        arm = (self.channel.trial or {}).get("arm")
-        if arm is None:
+        view = self.channel.trial_view
+        if view is None:
             raise RuntimeError("no robot connected yet")
-        allowed, why = self._unlock_allowed(bool(arm.receive.isProtectiveStopped()))
+        allowed, why = self._unlock_allowed(view.arm.status().protective_stopped)
         if not allowed:
             raise RuntimeError(why)
-        with arm.lock:
-            dash = arm.backend.dashboard
-            if not dash.isConnected():
-                dash.connect()
-            dash.unlockProtectiveStop()
-            still = bool(arm.receive.isProtectiveStopped())
-        if still:
-            raise RuntimeError("the controller is still protective-stopped after unlockProtectiveStop")
+        view.arm.unlock_protective_stop()
         self._protective_since = None
 
     def _unlock_allowed(self, protective: bool) -> tuple[bool, str]:
@@ -272,51 +268,55 @@ class Panel:
                 return
 
     def _snapshot(self) -> p.Snapshot:
-        ch, trial = self.channel, self.channel.trial or {}
+        ch, view = self.channel, self.channel.trial_view  # one read: this trial's arm and scene
         records, self._sent["version"] = self.feed.since(self._sent["version"])
-        snap = p.Snapshot(records=records, loop=ch.status, halt_reason=ch.halt_reason, run_error=self.run_error)
+        snap = p.Snapshot(records=records, loop=str(ch.status), halt_reason=ch.halt_reason, run_error=self.run_error)
         snap.cleared, self._cleared = self._cleared, False
         now = time.monotonic()
         if (self.feed.decision_version != self._sent["decision"]
                 and now - self._sent["decision_at"] >= HEAVY_PERIOD_S):
             self._sent["decision"], self._sent["decision_at"] = self.feed.decision_version, now
             snap.decision = self.feed.decision
-        snap.robot = self._robot_status(trial.get("arm"))
+        snap.robot = self._robot_status(view)
         snap.unlock = self._unlock_allowed(bool(snap.robot.get("protective")))
-        twin = trial.get("twin")
-        if twin is not None:
-            snap.twin_id = id(twin)
-            if twin is not self._sent["twin"]:
-                snap.twin = twin_scene(twin)
-            snap.objects = {name: twin.object_pose(name) for name in twin.object_names}
-        self._sent["twin"] = twin
-        if trial:
-            snap.trial = {k: trial[k] for k in ("index", "total", "name", "task", "condition", "mode", "k", "seed")}
-            snap.trial["next_setup"] = self._next_setup(trial)
+        scene = view.scene if view is not None else None
+        if scene is not None:
+            snap.twin_id = id(scene)
+            if scene is not self._sent["scene"]:
+                snap.twin = twin_scene(scene)
+            snap.objects = {name: scene.object_pose(name) for name in scene.object_names}
+        self._sent["scene"] = scene
+        if view is not None:
+            t = view.trial
+            snap.trial = {"index": t.index, "total": t.total, "name": t.name, "task": t.task,
+                          "condition": t.condition, "mode": t.mode, "k": t.k, "seed": t.seed,
+                          "next_setup": self._next_setup(t, scene is not None)}
         while self._replies:
             snap.replies.append(self._replies.popleft())
         return snap
 
-    def _robot_status(self, arm) -> dict:
-        if arm is None:
+    def _robot_status(self, view: TrialView | None) -> dict:
+        """The arm's status for the page (``{}`` before any trial), and when its protective
+        stop began (for UR's unlock delay)."""
+        if view is None:
             return {}
         try:
-            status = {"robot_mode": int(arm.receive.getRobotMode()), "safety_mode": int(arm.receive.getSafetyMode()),
-                      "protective": bool(arm.receive.isProtectiveStopped())}
+            status = view.arm.status()
         except Exception as err:  # a disconnected backend: show that, keep going
             return {"robot_error": str(err)}
-        if status["protective"]:
+        if status.protective_stopped:
             self._protective_since = self._protective_since or time.monotonic()
         else:
             self._protective_since = None
-        return status
+        return {"robot_mode": status.robot_mode, "safety_mode": status.safety_mode,
+                "protective": status.protective_stopped}
 
     @staticmethod
-    def _next_setup(trial: dict) -> str | None:
-        nxt = trial.get("next_setup")
-        if nxt is None and trial["index"] + 1 < trial["total"]:
-            nxt = ("the twin lays out the next scene itself" if trial.get("twin") is not None
-                   else setup_instruction(trial["task"], trial["seed"] + 1))
+    def _next_setup(trial: Trial, on_twin: bool) -> str | None:
+        nxt = trial.next_setup
+        if nxt is None and trial.index + 1 < trial.total:
+            nxt = ("the twin lays out the next scene itself" if on_twin
+                   else setup_instruction(trial.task, trial.seed + 1))
         return nxt
 
 
@@ -325,21 +325,21 @@ def setup_instruction(task_name: str, seed: int) -> str:
     base frame; yaw about z), for a person setting up a real cell."""
     import numpy as np
 
-    from reconvla_ur5.sim.tasks import load_task, sample_layout
+    from reconvla_ur5.envs.tasks import load_task, sample_layout
 
     layout = sample_layout(load_task(task_name), seed)
     return "; ".join(f"{name} at x={x:.3f} m, y={y:.3f} m, yaw={np.degrees(yaw):.0f}°"
                      for name, (x, y, yaw) in layout.items())
 
 
-def twin_scene(twin) -> tuple[p.TwinGeom, ...]:
+def twin_scene(scene: SceneView) -> tuple[p.TwinGeom, ...]:
     """The twin's table and free objects as primitives in their bodies' frames."""
     import mujoco
 
-    m = twin.model
+    m = scene.model
     kinds = {mujoco.mjtGeom.mjGEOM_BOX: "box", mujoco.mjtGeom.mjGEOM_CYLINDER: "cylinder",
              mujoco.mjtGeom.mjGEOM_SPHERE: "sphere"}
-    bodies = {0: "table"} | {m.body(name).id: name for name in twin.object_names}
+    bodies = {0: "table"} | {m.body(name).id: name for name in scene.object_names}
     geoms = []
     for g in range(m.ngeom):
         parent = bodies.get(int(m.geom_bodyid[g]))

@@ -1,1 +1,1 @@
-"""Policies behind one protocol: the π0 adapter, the compact sim policy, remote client/server."""
+"""Policies behind one protocol: the π0 adapter, the compact sim policy, and the LeRobotDataset episode format they learn from."""

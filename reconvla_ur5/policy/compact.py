@@ -18,7 +18,7 @@ Shape (π0 in miniature):
 - **Training target** (π0): ``x_t = t·ε + (1−t)·a``, ``u_t = ε − a``, MSE on ``v_t − u_t``.
 
 States and actions are normalised with mean/std stored in the checkpoint; ``sample`` returns
-unnormalised actions in the DESIGN.md convention, the grip snapped to open (0) / closed (1)
+unnormalised actions in the project's convention (``reconvla_ur5.conventions``), the grip snapped to open (0) / closed (1)
 as the demonstrations command it (``grip_threshold``).
 """
 
@@ -40,7 +40,8 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from reconvla_ur5.policy.protocol import ACTION_DIM, STATE_DIM, Candidates, Observation
+from reconvla_ur5.conventions import ACTION_DIM, CAMERAS, STATE_DIM
+from reconvla_ur5.policy.protocol import Candidates, Observation
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -52,7 +53,7 @@ GRIP_INDEX = 6
 class CompactFlowConfig:
     """Sizes of the compact policy; stored as ``config.json`` next to the weights."""
 
-    cameras: tuple[str, ...] = ("scene", "wrist")
+    cameras: tuple[str, ...] = CAMERAS
     image_size: int = 64  # encoder input (pixels, square); frames are area-resized to it
     conv_channels: tuple[int, ...] = (16, 32, 64, 64)  # each conv halves the resolution
     chunk_size: int = 8
@@ -440,7 +441,7 @@ class CompactFlowPolicy:
         return self._word_cache[instruction]
 
     def unnormalize_actions(self, actions_norm: torch.Tensor) -> torch.Tensor:
-        """Normalised ``(..., 7)`` → the DESIGN.md convention; grip snapped to {0, 1} at
+        """Normalised ``(..., 7)`` → the project's action convention; grip snapped to {0, 1} at
         ``grip_threshold`` (or clipped to [0, 1] when it is None)."""
         a = actions_norm * self.normalizer.action_std + self.normalizer.action_mean
         grip = a[..., GRIP_INDEX]

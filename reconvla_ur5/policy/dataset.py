@@ -20,8 +20,14 @@ from pathlib import Path
 import av
 import numpy as np
 
+from reconvla_ur5.conventions import (
+    ACTION_DIM,
+    ACTION_NAMES,
+    CAMERAS,
+    STATE_DIM,
+    STATE_NAMES,
+)
 from reconvla_ur5.policy.compact import resize_frame
-from reconvla_ur5.policy.protocol import ACTION_DIM, STATE_DIM
 
 IMAGE_KEY = "observation.images.{camera}"
 STATE_KEY = "observation.state"
@@ -44,15 +50,14 @@ def scheduling_kept():
             os.sched_setscheduler(0, policy, param)
 
 
-def demo_features(cameras: tuple[str, ...] = ("scene", "wrist"), image_hw: tuple[int, int] = (128, 128)) -> dict:
-    """The sim cell's LeRobotDataset feature spec (team brief), for ``LeRobotDataset.create``."""
+def demo_features(cameras: tuple[str, ...] = CAMERAS, image_hw: tuple[int, int] = (128, 128)) -> dict:
+    """The LeRobotDataset v3 features of a demonstration set (names, shapes, dtypes), for
+    ``LeRobotDataset.create``: every recorder writes these, so one loader reads them all."""
     features = {IMAGE_KEY.format(camera=c): {"dtype": "video", "shape": (*image_hw, 3),
                                              "names": ["height", "width", "channels"]}
                 for c in cameras}
-    features[STATE_KEY] = {"dtype": "float32", "shape": (STATE_DIM,),
-                           "names": ["x", "y", "z", "qx", "qy", "qz", "qw", "grip"]}
-    features[ACTION_KEY] = {"dtype": "float32", "shape": (ACTION_DIM,),
-                            "names": ["dx", "dy", "dz", "drx", "dry", "drz", "grip"]}
+    features[STATE_KEY] = {"dtype": "float32", "shape": (STATE_DIM,), "names": list(STATE_NAMES)}
+    features[ACTION_KEY] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": list(ACTION_NAMES)}
     return features
 
 
@@ -121,7 +126,7 @@ def _decode_file(path: Path, size: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def load_demos(root: str | Path, image_size: int,
-               cameras: tuple[str, ...] = ("scene", "wrist")) -> DemoFrames:
+               cameras: tuple[str, ...] = CAMERAS) -> DemoFrames:
     """Read a LeRobotDataset v3 folder fully into memory (frames resized to ``image_size``)."""
     root = Path(root)
     info_path = root / "meta" / "info.json"

@@ -28,10 +28,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from reconvla_ur5.conventions import STATE_DIM
 from reconvla_ur5.policy.pi0_arch import build_pi0_policy, read_architecture
-from reconvla_ur5.policy.pi0_io import (GRIP_ACTION_INDEX, IO_FILENAME, OUR_IMAGE_KEYS,
-                                        TOKENIZER_DIRNAME, Pi0IOMap)
-from reconvla_ur5.policy.protocol import STATE_DIM, Candidates, Observation
+from reconvla_ur5.policy.pi0_io import (
+    GRIP_ACTION_INDEX,
+    IO_FILENAME,
+    OUR_IMAGE_KEYS,
+    TOKENIZER_DIRNAME,
+    Pi0IOMap,
+)
+from reconvla_ur5.policy.protocol import Candidates, Observation
 
 PREPROCESSOR_FILE = "policy_preprocessor.json"
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
@@ -121,9 +127,14 @@ class Pi0Adapter:
         z_a ``(K, H, L)`` from the last Euler step and the prefix/denoise seconds.
         """
         from lerobot.policies.common.flow_matching import euler_integrate
-        from lerobot.policies.common.vla_utils import (make_att_2d_masks,
-                                                       prepare_attention_masks_4d)
-        from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+        from lerobot.policies.common.vla_utils import (
+            make_att_2d_masks,
+            prepare_attention_masks_4d,
+        )
+        from lerobot.utils.constants import (
+            OBS_LANGUAGE_ATTENTION_MASK,
+            OBS_LANGUAGE_TOKENS,
+        )
 
         k = noise.shape[0]
         if batch["observation.state"].shape[0] != 1:

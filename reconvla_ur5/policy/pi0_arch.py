@@ -2,10 +2,10 @@
 
 LeRobot 0.6.1's ``PI0Config`` accepts only the ``gemma_2b``/``gemma_300m`` variants and
 ``PaliGemmaWithExpertModel`` hard-codes SigLIP-So400m, a 2048-wide projection and a 257152
-vocabulary. A smaller π0 (tests, benchmarks) is built by swapping, only while the model is
-constructed, three names that ``modeling_pi0`` looks up at call time: ``get_gemma_config``
-and the two model classes, whose configs are shrunk before the original class is built.
-Nothing of LeRobot is copied; the modules are LeRobot's.
+vocabulary, with no parameter to change them. A smaller π0 (tests, benchmarks) is built by
+rebinding, only while the model is constructed, three names that ``modeling_pi0`` looks up
+at call time: ``get_gemma_config`` and the two model classes, whose configs are shrunk before
+the original class is built. Nothing of LeRobot is copied; the modules are LeRobot's.
 
 A checkpoint folder built this way carries ``reconvla_pi0_arch.json``; the loader rebuilds the
 same architecture from it. A folder without that file is a standard full-size π0.
@@ -18,7 +18,7 @@ import json
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from unittest import mock
+from types import ModuleType
 
 import torch
 
@@ -99,6 +99,21 @@ def _gemma_config(size: GemmaSize):
 
 
 @contextlib.contextmanager
+def rebound(module: ModuleType, **names) -> Iterator[None]:
+    """Bind ``module.<name> = value`` for each of ``names`` within the block, then restore the
+    originals (also on error). Module globals are the only hook LeRobot's π0 constructors
+    offer. The binding is process-wide: a π0 built in another thread meanwhile gets it too."""
+    originals = {name: getattr(module, name) for name in names}
+    try:
+        for name, value in names.items():
+            setattr(module, name, value)
+        yield
+    finally:
+        for name, value in originals.items():
+            setattr(module, name, value)
+
+
+@contextlib.contextmanager
 def pi0_architecture(arch: Pi0Architecture | None) -> Iterator[None]:
     """Within this block, ``PI0Policy(config)`` builds ``arch`` instead of the full size.
 
@@ -136,10 +151,9 @@ def pi0_architecture(arch: Pi0Architecture | None) -> Iterator[None]:
             raise ValueError(f"unknown Gemma variant {variant!r}; valid: {', '.join(sizes)}")
         return sizes[variant]
 
-    with (mock.patch.object(modeling_pi0, "get_gemma_config", gemma_config),
-          mock.patch.object(modeling_pi0, "PaliGemmaForConditionalGenerationWithPiGemma",
-                            build_paligemma),
-          mock.patch.object(modeling_pi0, "PiGemmaForCausalLM", build_expert)):
+    with rebound(modeling_pi0, get_gemma_config=gemma_config,
+                  PaliGemmaForConditionalGenerationWithPiGemma=build_paligemma,
+                  PiGemmaForCausalLM=build_expert):
         yield
 
 

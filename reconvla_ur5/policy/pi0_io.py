@@ -22,7 +22,7 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from reconvla_ur5.policy.protocol import ACTION_DIM, STATE_DIM
+from reconvla_ur5.conventions import ACTION_DIM, STATE_DIM
 
 IO_FILENAME = "reconvla_io.json"
 TOKENIZER_DIRNAME = "tokenizer"  # the checkpoint folder's local tokenizer

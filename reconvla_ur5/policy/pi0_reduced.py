@@ -22,14 +22,23 @@ import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from unittest import mock
 
 import torch
 
-from reconvla_ur5.policy.pi0_arch import (ARCH_FILENAME, GemmaSize, Pi0Architecture, SiglipSize,
-                                          build_pi0_policy)
-from reconvla_ur5.policy.pi0_io import IO_FILENAME, OUR_IMAGE_KEYS, TOKENIZER_DIRNAME, Pi0IOMap
-from reconvla_ur5.policy.protocol import ACTION_DIM, STATE_DIM
+from reconvla_ur5.conventions import ACTION_DIM, STATE_DIM
+from reconvla_ur5.policy.pi0_arch import (
+    ARCH_FILENAME,
+    GemmaSize,
+    Pi0Architecture,
+    SiglipSize,
+    build_pi0_policy,
+)
+from reconvla_ur5.policy.pi0_io import (
+    IO_FILENAME,
+    OUR_IMAGE_KEYS,
+    TOKENIZER_DIRNAME,
+    Pi0IOMap,
+)
 
 SPECIAL_TOKENS = ("<pad>", "<eos>", "<bos>", "<unk>")
 BYTE_VOCAB_SIZE = len(SPECIAL_TOKENS) + 256
@@ -86,9 +95,10 @@ def make_pi0_processors(config, dataset_stats, tokenizer):
 
     from lerobot.policies.pi0 import processor_pi0
 
-    with mock.patch.object(processor_pi0, "TokenizerProcessorStep",
-                           functools.partial(processor_pi0.TokenizerProcessorStep,
-                                             tokenizer=tokenizer)):
+    from reconvla_ur5.policy.pi0_arch import rebound
+
+    with rebound(processor_pi0, TokenizerProcessorStep=functools.partial(processor_pi0.TokenizerProcessorStep,
+                                                                          tokenizer=tokenizer)):
         return processor_pi0.make_pi0_pre_post_processors(config, dataset_stats)
 
 

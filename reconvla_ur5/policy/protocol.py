@@ -1,10 +1,7 @@
 """The policy contract: K candidate action chunks and their latents from one observation.
 
-Conventions (DESIGN.md, "Conventions of the data"):
-- action, 7-D: ``[dx, dy, dz, drx, dry, drz, grip]`` in the robot base frame, metres and a
-  rotation vector in radians; ``grip`` is an absolute command in [0, 1], 0 open.
-- state, 8-D: ``[x, y, z, qx, qy, qz, qw, grip]``, TCP position in metres, orientation as a
-  unit quaternion canonicalised to ``qw >= 0``, gripper opening in [0, 1].
+Action (7-D) and state (8-D) as :mod:`reconvla_ur5.conventions` states them (the state's
+quaternion sign fixed against the tool-down reference, grip 0 open / 1 closed);
 - latent ``z_a``: the action expert's hidden state entering its output projection at the
   last denoising step, one vector per action of the chunk.
 """
@@ -16,9 +13,6 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
-
-ACTION_DIM = 7
-STATE_DIM = 8
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Action-instability baselines from EU-VLA (Valle et al. 2025).
 
-Over a window of the last ``window`` executed actions ``a_t`` (7-D, see DESIGN.md):
+Over a window of the last ``window`` executed actions ``a_t`` (7-D, ``reconvla_ur5.conventions``):
 
 * ``A-PI`` (position instability)     = mean |Δa|
 * ``A-VI`` (velocity instability)     = mean |Δ²a| / 2

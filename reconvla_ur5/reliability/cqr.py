@@ -42,13 +42,14 @@ import numpy as np
 import torch
 from torch import nn
 
+from reconvla_ur5.conventions import ACTION_DIM, POSE_DIMS
+
 from ._checks import finite_matrix, finite_vector, probability
 from ._io import expect_array, load_artifact, save_artifact
 from .split import split_by_episode
 
 VARIANTS = ("dis", "cos", "piw")
-ACTION_DIM = 7
-DEFAULT_TARGET_DIMS = 6  # [dx, dy, dz, drx, dry, drz]; grip (index 6) excluded
+DEFAULT_TARGET_DIMS = POSE_DIMS  # [dx, dy, dz, drx, dry, drz]; the grip (index 6) excluded
 _COS_EPS = 1e-12
 _ARTIFACT = "cqr"
 

@@ -4,9 +4,9 @@
 ``D_M(s) = sqrt((s − μ)ᵀ (Σ + λI)⁻¹ (s − μ))``, computed as ``||L⁻¹(s − μ)||₂`` with the
 Cholesky factor ``Σ + λI = L Lᵀ`` and a triangular solve (no explicit inverse).
 
-The state convention of this application is 8-D ``[x, y, z, qx, qy, qz, qw, grip]`` (TCP
-position in m, base frame; unit quaternion canonicalised to ``qw ≥ 0``; grip in [0, 1]);
-the class itself works for any width.
+The state of this application is 8-D ``[x, y, z, qx, qy, qz, qw, grip]`` (TCP position in m,
+base frame; a unit quaternion with the sign rule of ``reconvla_ur5.conventions``; grip in
+[0, 1], 1 closed); the class itself works for any width.
 
 Thresholds: :func:`smd_threshold_quantile` (the paper's γ-quantile of calibration
 distances) or :func:`youden_threshold` (a sweep over quantile levels maximising

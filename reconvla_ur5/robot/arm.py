@@ -1,4 +1,5 @@
-"""The arm as the control loop sees it: read the state, send an action, halt, close.
+"""The arm as the control loop and the operator panel see it: read the state, send an action,
+halt, close; the controller's status and the protective-stop unlock.
 
 Wraps any backend with ur_rtde's shape (``.control``, ``.receive``, ``.dashboard``,
 ``.gripper``: the MuJoCo twin or :mod:`reconvla_ur5.robot.ur_rtde_backend`). LeRobot-style,
@@ -7,8 +8,9 @@ the safety clamps live here and :meth:`Arm.send_action` returns what was actuall
 Every ur_rtde return value is checked: a ``False`` raises :class:`RobotFault` with the reason
 and the controller's safety/runtime state, and the caller ends the episode through
 :meth:`Arm.close` (``servoStop()`` then ``stopScript()``, ur_rtde's fixed-rate loop idiom).
-After :meth:`Arm.halt` no motion command is sent until :meth:`Arm.resume`. All backend calls
-go through one lock, so a watchdog thread may halt the arm while the loop is deciding.
+After :meth:`Arm.halt` no motion command is sent until :meth:`Arm.resume`. Every backend
+call but :meth:`Arm.status`'s goes through one lock, so a watchdog thread may halt the arm
+while the loop is deciding and a panel may unlock it between episodes.
 """
 
 from __future__ import annotations
@@ -21,9 +23,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from reconvla_ur5.robot.interface import Backend
 from reconvla_ur5.robot.robotiq import GripperError
 from reconvla_ur5.robot.safety import SafetyLayer, SafetyVerdict, UnsafeCommand, check_sendable
-from reconvla_ur5.robot.state import target_from_action
+from reconvla_ur5.conventions import target_from_action
 
 GRIP_COUNTS = 255  # Robotiq positions 0..255 (0 open); grip in [0, 1] maps to round(255·grip)
 
@@ -78,10 +81,18 @@ class ServoConfig:
         return 1.0 / self.rate_hz
 
 
+def ticks_for_step(step: int, decision_dt_s: float, rate_hz: float) -> int:
+    """Servo periods of executed action ``step``: the running count is ``floor(n·dt·rate)``,
+    so a 10 Hz decision at 125 Hz alternates 12 and 13 ticks and keeps 0.1 s on average."""
+    per = decision_dt_s * rate_hz
+    return max(1, math.floor((step + 1) * per + 1e-9) - math.floor(step * per + 1e-9))
+
+
 @dataclass(frozen=True)
 class RobotState:
     """One reading of the controller: TCP pose (base frame, m / rotation vector rad), joints
-    (rad), gripper opening in [0, 1], the controller timestamp (s) and its status."""
+    (rad), gripper position in [0, 1] (0 open, 1 closed), the controller timestamp (s) and its
+    status."""
 
     tcp_pose_base: np.ndarray
     q: np.ndarray
@@ -97,6 +108,16 @@ class RobotState:
                 "timestamp_s": self.timestamp_s, "safety_mode": self.safety_mode,
                 "runtime_state": self.runtime_state, "protective_stopped": self.protective_stopped,
                 "emergency_stopped": self.emergency_stopped}
+
+
+@dataclass(frozen=True)
+class ArmStatus:
+    """The controller's modes as an operator reads them: robot mode and safety mode (ur_rtde's
+    codes, :mod:`reconvla_ur5.robot.interface`) and whether it is protective-stopped."""
+
+    robot_mode: int
+    safety_mode: int
+    protective_stopped: bool
 
 
 @dataclass(frozen=True)
@@ -125,7 +146,7 @@ class Sent:
 class Arm:
     """A backend plus the safety layer, driven at the servo rate."""
 
-    def __init__(self, backend, safety: SafetyLayer, servo: ServoConfig):
+    def __init__(self, backend: Backend, safety: SafetyLayer, servo: ServoConfig):
         self.backend = backend
         self.control, self.receive, self.gripper = backend.control, backend.receive, backend.gripper
         self.safety, self.servo = safety, servo
@@ -138,7 +159,7 @@ class Arm:
         self._watchdog_armed = False
 
     # -- checks ----------------------------------------------------------------------------
-    def _status(self) -> str:
+    def _diagnostics(self) -> str:
         try:
             return (f"safety_mode={self.receive.getSafetyMode()} runtime_state={self.receive.getRuntimeState()} "
                     f"protective_stopped={self.receive.isProtectiveStopped()}")
@@ -148,7 +169,7 @@ class Arm:
     def _check(self, ok, call: str) -> None:
         if ok is not True:
             stopped = bool(self.receive.isProtectiveStopped())
-            raise RobotFault(f"{call} returned {ok!r} ({self._status()})", protective_stop=stopped)
+            raise RobotFault(f"{call} returned {ok!r} ({self._diagnostics()})", protective_stop=stopped)
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> None:
@@ -177,7 +198,7 @@ class Arm:
             problem = None
             try:
                 if self.control.servoStop(self.servo.stop_deceleration) is not True:
-                    problem = f"servoStop() refused at close ({self._status()})"
+                    problem = f"servoStop() refused at close ({self._diagnostics()})"
             finally:
                 self.control.stopScript()
             return problem
@@ -198,6 +219,13 @@ class Arm:
         if tcp.shape != (6,) or q.shape != (6,) or not (np.all(np.isfinite(tcp)) and np.all(np.isfinite(q))):
             raise RobotFault(f"receive interface reported a non-finite state: tcp={tcp.tolist()} q={q.tolist()}")
         return state
+
+    def status(self) -> ArmStatus:
+        """The controller's robot mode, safety mode and protective stop. Callable from any
+        thread without the lock: the receive getters read ur_rtde's state stream (the twin
+        locks itself), so a panel polling this never delays a servo period."""
+        return ArmStatus(int(self.receive.getRobotMode()), int(self.receive.getSafetyMode()),
+                         bool(self.receive.isProtectiveStopped()))
 
     # -- commanding ------------------------------------------------------------------------
     def _stream(self, start_pose: np.ndarray, target_pose: np.ndarray, ticks: int) -> tuple[np.ndarray, np.ndarray]:
@@ -304,3 +332,27 @@ class Arm:
             self.halted = False
             self._interrupt.clear()
             self._last_target = None
+
+    def unlock_protective_stop(self) -> None:
+        """Clear a protective stop with the dashboard's ``unlockProtectiveStop`` (reconnecting
+        the dashboard when its connection dropped). The dashboard returns nothing, so the
+        controller is asked afterwards: :class:`RobotFault` if it is still protective-stopped.
+        UR refuses an unlock within 5 s of the stop; the caller waits that out."""
+        with self.lock:
+            dashboard = self.backend.dashboard
+            if not dashboard.isConnected():
+                dashboard.connect()
+            dashboard.unlockProtectiveStop()
+            still = bool(self.receive.isProtectiveStopped())
+        if still:
+            raise RobotFault("the controller is still protective-stopped after unlockProtectiveStop",
+                             protective_stop=True)
+
+
+def make_arm(cfg, backend: Backend) -> Arm:
+    """``backend`` behind the kinematics, safety layer and servo stream of ``cfg`` (any
+    configuration with ``kinematics``, ``safety`` and ``servo`` sections: a
+    ``control.config.LoopConfig``). The one place an arm is put together."""
+    from reconvla_ur5.robot.kinematics import Kinematics
+
+    return Arm(backend, SafetyLayer(cfg.safety, Kinematics.from_config(cfg.kinematics)), cfg.servo)

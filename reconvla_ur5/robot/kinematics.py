@@ -6,7 +6,7 @@ both agree on where ``tool0`` is. Poses are ur_rtde's ``[x, y, z, rx, ry, rz]`` 
 frame in the base frame (metres, rotation vector in radians); joint vectors are 6 radians.
 
 Pinocchio keeps one ``Data`` per model and ``data.oMf[i]`` is overwritten by the next FK
-call (DESIGN.md's pitfall), so every pose leaving this module is a copy.
+call (a Pinocchio pitfall), so every pose leaving this module is a copy.
 """
 
 from __future__ import annotations
@@ -43,12 +43,25 @@ class IKResult:
     iterations: int
 
 
+@dataclass(frozen=True)
+class KinematicsConfig:
+    """Frames the controller reports in (UR's ``base``) and the TCP offset from ``tool0``."""
+
+    base_frame: str = "base"
+    tool_frame: str = "tool0"
+    tcp_offset: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
 class Kinematics:
     """FK / Jacobian / IK of one serial arm between ``base_frame`` and ``tool_frame``.
 
     ``tool_offset`` is an optional ``[x, y, z, rx, ry, rz]`` TCP offset in the tool frame
     (ur_rtde's ``setTcp``), so poses match what the controller reports with a TCP set.
     """
+
+    @classmethod
+    def from_config(cls, cfg: KinematicsConfig) -> "Kinematics":
+        return cls(tool_frame=cfg.tool_frame, base_frame=cfg.base_frame, tool_offset=cfg.tcp_offset)
 
     def __init__(self, urdf: str | Path | None = None, tool_frame: str = ur5.TOOL_FRAME,
                  base_frame: str = ur5.BASE_FRAME, tool_offset=None):

@@ -1,6 +1,6 @@
 """UR5 constants in one place: the model both MuJoCo and Pinocchio load, and its rates.
 
-The model is example-robot-data's CB-series UR5 URDF (DESIGN.md): d1=0.089159, a2=0.425,
+The model is example-robot-data's CB-series UR5 URDF (docs/conventions.md): d1=0.089159, a2=0.425,
 a3=0.39225, d4=0.10915, d5=0.09465, d6=0.0823; joint limits ±2π, elbow ±π.
 """
 

@@ -10,7 +10,7 @@ import torch
 
 from reconvla_ur5.policy.compact import CompactFlowConfig, CompactFlowPolicy
 from reconvla_ur5.policy.dataset import ACTION_KEY, IMAGE_KEY, STATE_KEY, demo_features, scheduling_kept
-from reconvla_ur5.robot.state import TOOL_DOWN_REFERENCE_XYZW, canonical_quat_xyzw
+from reconvla_ur5.conventions import TOOL_DOWN_REFERENCE_XYZW, canonical_quat_xyzw
 
 TASKS = ("move the red cube near the blue bin", "move the wipes near the red cup")
 

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from reconvla_ur5.calibration import cqr as cqr_cal
-from reconvla_ur5.calibration.cli import demo_steps, main
+from reconvla_ur5.calibration.cqr import demo_steps
+from reconvla_ur5.jobs.calibrate import main
 from reconvla_ur5.policy.compact import CompactFlowPolicy
 from reconvla_ur5.policy.dataset import load_demos
 from reconvla_ur5.policy.protocol import Observation
@@ -148,7 +149,7 @@ def test_cqr_dataset_missing_a_feature_writes_nothing(make_demos, policy_dir, tm
 
 def test_cqr_closed_loop_on_the_twin(policy_dir, tmp_path):
     """6 scenes of one task, 1 rollout each, 4 decisions: the policy acts, the expert labels."""
-    from reconvla_ur5.sim.tasks import demonstrated_task_names
+    from reconvla_ur5.envs.tasks import demonstrated_task_names
 
     task = demonstrated_task_names()[0]
     out = tmp_path / "cqr"
@@ -172,17 +173,18 @@ def test_closed_loop_rows_replay_on_the_twin(make_policy):
     """Each row's a_gt is the expert's action at the state the policy's own actions reached:
     replaying the recorded â on a fresh twin (deterministic) gives the same labels."""
     from reconvla_ur5.calibration.closed_loop import collect_closed_loop
-    from reconvla_ur5.robot.state import action_from_target
-    from reconvla_ur5.sim.episode import TaskEnv
-    from reconvla_ur5.sim.expert import ScriptedExpert
-    from reconvla_ur5.sim.tasks import demonstrated_task_names, load_task
+    from reconvla_ur5.conventions import action_from_target
+    from reconvla_ur5.control.config import load_config
+    from reconvla_ur5.envs.task_env import TaskEnv
+    from reconvla_ur5.envs.expert import ScriptedExpert
+    from reconvla_ur5.envs.tasks import demonstrated_task_names, load_task
 
     policy = make_policy()
     name = demonstrated_task_names()[0]
     d, rollouts = collect_closed_loop(policy, [name], "standard", 1, 1, layout_seed=7, seed=2,
                                       max_steps=3)
     assert d.n == rollouts[0]["steps"] == 3 and d.latents.shape == (3, policy.latent_dim)
-    env = TaskEnv()
+    env = TaskEnv(load_config())
     try:
         task = load_task(name)
         obs = env.reset(task, "standard", 7)

@@ -8,11 +8,11 @@ import json
 import numpy as np
 import pytest
 
-from reconvla_ur5.calibration.cli import main
+from reconvla_ur5.jobs.calibrate import main
 from reconvla_ur5.control.records import EpisodeResult, EpisodeWriter, StepRecord, write_json_atomic
 from reconvla_ur5.reliability.smd import SMD
 from reconvla_ur5.reliability.split import split_by_episode
-from reconvla_ur5.robot.state import canonical_quat_xyzw, tcp_pose_from_state
+from reconvla_ur5.conventions import canonical_quat_xyzw, tcp_pose_from_state
 
 RIDGE = 1e-6
 

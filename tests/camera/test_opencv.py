@@ -2,23 +2,12 @@
 
 import time
 
-import cv2
 import numpy as np
 import pytest
+from support.video import write_video
 
 from reconvla_ur5.camera.opencv import OpenCVCamera
 from reconvla_ur5.camera.twin import RenderedCamera
-
-
-def write_video(path, n_frames=10, size=(64, 48), fps=20.0):
-    """Frames whose red channel encodes the index (BGR on disk, so red is channel 2)."""
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, size)
-    assert writer.isOpened()
-    for i in range(n_frames):
-        bgr = np.zeros((size[1], size[0], 3), np.uint8)
-        bgr[..., 2] = 20 * i + 10
-        writer.write(bgr)
-    writer.release()
 
 
 def wait_for(predicate, timeout_s=5.0):

@@ -2,15 +2,10 @@
 
 import json
 
-import numpy as np
 import pytest
-import torch
 
 from reconvla_ur5 import cli
-from reconvla_ur5.control.config import DEFAULT_CONFIG
-from reconvla_ur5.policy.compact import CompactFlowConfig, CompactFlowPolicy
-from reconvla_ur5.reliability.cqr import CQR
-from reconvla_ur5.reliability.smd import SMD
+from support.cells import make_cell
 
 EPISODE_FIELDS = {"task", "condition", "mode", "seed", "success", "halted_by_smd", "protective_stop", "steps",
                   "end_reason", "scores", "smd_gate", "safety_mode"}
@@ -19,27 +14,7 @@ EPISODE_FIELDS = {"task", "condition", "mode", "seed", "success", "halted_by_smd
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory):
     """A checkpoint and calibration artifacts of a small random policy, and a config naming them."""
-    root = tmp_path_factory.mktemp("cell")
-    torch.manual_seed(0)
-    policy = CompactFlowPolicy(CompactFlowConfig(image_size=32, conv_channels=(8, 16), chunk_size=4, width=32,
-                                                 expert_layers=1, heads=2, num_steps=3))
-    policy.normalizer.action_std.fill_(0.005)
-    policy.save(root / "ckpt")
-    rng = np.random.default_rng(0)
-    x = rng.normal(size=(600, 39)).astype(np.float32)
-    d = np.abs(x[:, -7:-1]).sum(axis=1) * 0.01
-    CQR(max_epochs=2, hidden=(8,)).fit(x[:400], d[:400]).calibrate(x[400:], d[400:]).save(root / "cqr")
-    home = np.array([0.45, 0.0, 0.30, np.sqrt(0.5), -np.sqrt(0.5), 0.0, 0.0, 0.0])
-    smd = SMD.fit(home + rng.normal(0, [0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.3], size=(500, 8)))
-    smd.threshold = 50.0
-    smd.save(root / "smd")
-    text = DEFAULT_CONFIG.read_text()
-    for old, new in (('"../checkpoints/sim"', f'"{root / "ckpt"}"'), ('"../calibration/sim/cqr"', f'"{root / "cqr"}"'),
-                     ('"../calibration/sim/smd"', f'"{root / "smd"}"')):
-        assert old in text
-        text = text.replace(old, new)
-    (root / "sim.toml").write_text(text)
-    return root
+    return make_cell(tmp_path_factory.mktemp("cell"))
 
 
 def test_run_writes_summary_and_episodes(cell, tmp_path, capsys):

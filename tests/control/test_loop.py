@@ -24,8 +24,8 @@ from reconvla_ur5.policy.compact import CompactFlowConfig, CompactFlowPolicy
 from reconvla_ur5.policy.protocol import Candidates
 from reconvla_ur5.reliability.cqr import CQR
 from reconvla_ur5.reliability.smd import SMD, smd_threshold_quantile
-from reconvla_ur5.robot.state import state_from_tcp_pose
-from reconvla_ur5.sim.episode import TaskEnv
+from reconvla_ur5.conventions import state_from_tcp_pose
+from reconvla_ur5.envs.task_env import TaskEnv
 
 TASK = "wipes_near_red_cup"
 MOTION_CALLS = ("servoL", "moveL", "moveJ", "speedL", "speedJ", "servoJ")
@@ -492,3 +492,25 @@ def test_workspace_edge_with_the_shipped_sim_smd(tmp_path, policy, cqr):
     assert gated.halted_by_smd and not gated.protective_stop
     assert ungated.protective_stop and not ungated.halted_by_smd
     assert x_halt[0] < x_stop[0] and ungated.scores["smd"]["max"] > smd.threshold
+
+
+def test_episode_observers_see_only_their_own_episode(tmp_path, policy, cqr, smd):
+    """``run_twin_episode``'s step and decision observers follow that episode and are gone after
+    it: a channel shared by a whole run (the panel's) keeps no callback of an earlier trial."""
+    from reconvla_ur5.control.episode import run_twin_episode
+    from reconvla_ur5.control.operator import OperatorChannel
+    from reconvla_ur5.envs.tasks import load_task
+
+    cfg = config(reliability={"mode": "cqr", "k": 3})
+    channel, steps, decisions = OperatorChannel(), [], []
+    env = TaskEnv(cfg)
+    try:
+        run_twin_episode(cfg, env, (policy, cqr, smd, smd.threshold), load_task(TASK), "standard", 0, tmp_path / "a",
+                         max_steps=3, operator=channel, observers=(steps.append,),
+                         decision_observers=(decisions.append,))
+        assert len(steps) == 3 and [d.step for d in decisions] == [0, 1, 2]
+        run_twin_episode(cfg, env, (policy, cqr, smd, smd.threshold), load_task(TASK), "standard", 1, tmp_path / "b",
+                         max_steps=2, operator=channel)
+    finally:
+        env.close()
+    assert len(steps) == 3 and len(decisions) == 3

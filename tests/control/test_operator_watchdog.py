@@ -3,18 +3,20 @@
 import threading
 import time
 
-from reconvla_ur5.control.operator import ABORT, RESUME, TIMEOUT, OperatorChannel, read_stdin_commands
+import pytest
+
+from reconvla_ur5.control.operator import Answer, LoopStatus, OperatorChannel, Request, read_stdin_commands
 from reconvla_ur5.control.watchdog import Watchdog
 
 
 def test_resume_and_abort_from_another_thread():
     ch = OperatorChannel()
     threading.Timer(0.05, ch.resume).start()
-    assert ch.wait_for_decision("smd", timeout_s=5) == RESUME and ch.status == "running"
+    assert ch.wait_for_decision("smd", timeout_s=5) == Answer.RESUME and ch.status == LoopStatus.RUNNING
     threading.Timer(0.05, ch.abort).start()
-    assert ch.wait_for_decision("smd", timeout_s=5) == ABORT and ch.status == "done"
+    assert ch.wait_for_decision("smd", timeout_s=5) == Answer.ABORT and ch.status == LoopStatus.DONE
     t0 = time.monotonic()
-    assert ch.wait_for_decision("smd", timeout_s=0.1) == TIMEOUT
+    assert ch.wait_for_decision("smd", timeout_s=0.1) == Answer.TIMEOUT
     assert time.monotonic() - t0 >= 0.1 and ch.halt_reason == "smd"
 
 
@@ -30,7 +32,34 @@ def test_stdin_lines_become_commands_and_early_ones_do_not_count():
 
     read_stdin_commands(ch, lines())
     time.sleep(0.05)
-    assert ch.wait_for_decision("x", timeout_s=5) == ABORT
+    assert ch.wait_for_decision("x", timeout_s=5) == Answer.ABORT
+
+
+def test_requests_are_typed_stop_motion_at_once_and_are_taken_once():
+    ch, stops = OperatorChannel(), []
+    ch.stop_motion = lambda: stops.append(1)
+    with pytest.raises(ValueError, match=r"expected one of \('halt', 'pause', 'abort'\), got 'jump'"):
+        ch.request("jump")
+    ch.set_status(LoopStatus.RUNNING)
+    ch.request("pause")  # the panel's action string names the request
+    assert stops == [1] and ch.take_request() is Request.PAUSE and ch.take_request() is None
+    ch.request(Request.HALT)
+    ch.set_status(LoopStatus.RUNNING)  # a new episode: a request made before it does not count
+    assert ch.take_request() is None
+
+
+def test_while_halted_only_an_abort_request_answers_the_wait():
+    ch = OperatorChannel()
+
+    def requests():
+        while ch.status != LoopStatus.HALTED:
+            time.sleep(0.01)
+        ch.request(Request.HALT)  # already stopped: nothing to do
+        ch.abort_run()
+
+    threading.Thread(target=requests, daemon=True).start()
+    assert ch.wait_for_decision("operator halt", timeout_s=5) == Answer.ABORT
+    assert ch.run_aborted and ch.take_request() is None
 
 
 def test_publish_reaches_subscribers():

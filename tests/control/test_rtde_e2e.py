@@ -5,25 +5,20 @@ written here, the twin's gripper on the server's URCap socket (127.0.0.2:63352).
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import torch
+from support.twin_server import start_twin_server
+from support.video import write_video
 
-from reconvla_ur5.control import run
+from reconvla_ur5.jobs import run
 from reconvla_ur5.policy.compact import CompactFlowConfig, CompactFlowPolicy
 from reconvla_ur5.reliability.cqr import CQR
 from reconvla_ur5.reliability.smd import SMD
-from reconvla_ur5.sim.rtde_server.testing import start_twin_server
 
 HOST = "127.0.0.2"
 
 
-def write_video(path, n=20):
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 64))
-    for i in range(n):
-        writer.write(np.full((64, 64, 3), 10 * i, np.uint8))
-    writer.release()
 
 
 @pytest.fixture
@@ -45,7 +40,7 @@ def artifacts(tmp_path):
     smd.threshold = 50.0
     smd.save(tmp_path / "smd")
     for cam in ("scene", "wrist"):
-        write_video(tmp_path / f"{cam}.avi")
+        write_video(tmp_path / f"{cam}.avi", n_frames=20, size=(64, 64), fps=30.0)
     config = f"""
 [robot]
 kind = "ur5"

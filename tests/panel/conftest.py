@@ -31,7 +31,7 @@ def build_cell(folder: Path, *, drift_m: float = 0.004, step_std_m: float = 0.00
     from reconvla_ur5.policy.compact import CompactFlowConfig, CompactFlowPolicy, Normalizer
     from reconvla_ur5.reliability.cqr import CQR
     from reconvla_ur5.reliability.smd import SMD, smd_threshold_quantile
-    from reconvla_ur5.robot.state import state_from_tcp_pose
+    from reconvla_ur5.conventions import state_from_tcp_pose
 
     torch.manual_seed(0)
     pcfg = CompactFlowConfig(image_size=32, conv_channels=(8, 16), chunk_size=8, width=32, expert_layers=1,
@@ -46,7 +46,7 @@ def build_cell(folder: Path, *, drift_m: float = 0.004, step_std_m: float = 0.00
     x = rng.normal(size=(600, width)).astype(np.float32)
     d = np.abs(x[:, -7:-1]).sum(axis=1) * 0.01 + rng.exponential(0.01, size=600)
     CQR(max_epochs=3, hidden=(16,), seed=0).fit(x[:400], d[:400]).calibrate(x[400:], d[400:]).save(folder / "cqr")
-    from reconvla_ur5.sim.episode import TaskEnv
+    from reconvla_ur5.envs.task_env import TaskEnv
 
     env = TaskEnv(load_config())
     env.reset("wipes_near_red_cup", "standard", seed=0, render=False)

@@ -7,7 +7,7 @@ import signal
 import time
 
 from reconvla_ur5.control.operator import OperatorChannel
-from reconvla_ur5.control.run import run_episodes
+from reconvla_ur5.control.episode import run_episodes
 from reconvla_ur5.panel.protocol import RunSettings
 from reconvla_ur5.panel.server import Panel
 
@@ -18,7 +18,7 @@ def _serve(cfg, out):
 
     def start_run(s: RunSettings):
         run_episodes(cfg.replace("reliability", k=s.k), task_name=s.task, condition=s.condition, episodes=1,
-                     seed=s.seed, out=out, max_steps=100_000, progress=False, operator=channel)
+                     seed=s.seed, out=out, max_steps=100_000, operator=channel)
 
     panel = Panel(channel, settings=RunSettings(k=4), start_run=start_run, port=0).start()
     panel.start_run_now(RunSettings(k=4))

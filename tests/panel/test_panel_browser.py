@@ -23,7 +23,7 @@ from playwright.sync_api import expect
 
 from reconvla_ur5.control import records as rec
 from reconvla_ur5.control.operator import OperatorChannel
-from reconvla_ur5.control.run import run_episodes
+from reconvla_ur5.control.episode import run_episodes
 from reconvla_ur5.panel.page import CHOSEN_RGB
 from reconvla_ur5.panel.protocol import Choices, RunSettings
 from reconvla_ur5.panel.server import Panel
@@ -51,7 +51,7 @@ class Served:
 
         def start_run(s: RunSettings):
             run_episodes(cfg.replace("reliability", mode=s.mode, k=s.k), task_name=s.task, condition=s.condition,
-                         episodes=s.episodes, seed=s.seed, out=out, max_steps=max_steps, progress=False,
+                         episodes=s.episodes, seed=s.seed, out=out, max_steps=max_steps,
                          operator=self.channel)
 
         self.panel = Panel(self.channel, settings=RunSettings(k=cfg.reliability.k), start_run=start_run,
@@ -224,7 +224,7 @@ def test_halt_stops_the_twin_within_one_control_period_and_resume_needs_confirma
 
     def stamped(what):  # the twin's clock once the request is registered (it is set inside request)
         request(what)
-        stamps[what] = s.channel.trial["twin"].sim_time_s
+        stamps[what] = s.channel.trial_view.scene.sim_time_s  # the scene view is the Twin
 
     s.channel.request = stamped
     s.panel.start_run_now(RunSettings(k=4))
@@ -233,7 +233,7 @@ def test_halt_stops_the_twin_within_one_control_period_and_resume_needs_confirma
     s.wait(lambda: s.channel.status == "halted", what="the halt")
     halt = s.events(rec.EVENT_OPERATOR_HALT)
     assert len(halt) == 1
-    twin, dt_s = s.channel.trial["twin"], 0.1
+    twin, dt_s = s.channel.trial_view.scene, 0.1
     # the twin moved for at most one decision period (its sim clock) after the loop had the request
     assert 0.0 <= halt[0].robot_time_s - stamps["halt"] <= dt_s + 1e-9
     pose, t_sim = twin.receive.getActualTCPPose(), twin.sim_time_s
@@ -295,7 +295,7 @@ def test_controls_without_the_token_are_refused(browser, serve, still_cell):
     page.get_by_role("button", name="Start", exact=True).click()
     page.get_by_text("Refused: start").wait_for(timeout=TIMEOUT_MS)
     time.sleep(0.5)
-    assert s.channel.trial is None and not s.records  # nothing started
+    assert s.channel.trial_view is None and not s.records  # nothing started
     s.panel.start_run_now(RunSettings(k=4))
     s.wait(lambda: len(s.records) >= 3, what="3 steps")
     page.get_by_role("button", name="Halt", exact=True).click()

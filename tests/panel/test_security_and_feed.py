@@ -31,7 +31,7 @@ def test_a_non_loopback_bind_needs_a_token_and_forces_it():
 
 
 def test_run_panel_off_loopback_without_token_is_refused_before_anything_binds(monkeypatch, capsys):
-    from reconvla_ur5.control import run
+    from reconvla_ur5.jobs import run
     from reconvla_ur5.panel.server import Panel
 
     def no_page(*a, **k):
@@ -91,7 +91,7 @@ def test_run_panel_serves_runs_and_exits(cell, tmp_path, capsys):
     import re
     import socket
 
-    from reconvla_ur5.control import run
+    from reconvla_ur5.jobs import run
     from reconvla_ur5.control.config import DEFAULT_CONFIG
 
     text = DEFAULT_CONFIG.read_text()

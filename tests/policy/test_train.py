@@ -12,7 +12,7 @@ from reconvla_ur5.cli import main as cli_main
 from reconvla_ur5.policy.compact import CompactFlowPolicy, resize_frame
 from reconvla_ur5.policy.dataset import load_demos, split_episodes, write_synthetic_demos
 from reconvla_ur5.policy.protocol import Observation
-from reconvla_ur5.policy.train import main as train_main
+from reconvla_ur5.jobs.train_policy import main as train_main
 
 TINY = ["--steps", "40", "--batch-size", "16", "--width", "32", "--expert-layers", "1",
         "--image-size", "32", "--holdout", "0.25", "--val-every", "20", "--eval-frames", "8",

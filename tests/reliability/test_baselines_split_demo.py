@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from reconvla_ur5.reliability import baselines, split_by_episode
-from reconvla_ur5.reliability.demo import main as demo_main
+from reconvla_ur5.jobs.stats_demo import main as demo_main
 
 
 def test_action_instability_by_hand():

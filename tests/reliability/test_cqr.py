@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from reconvla_ur5.reliability import CQR, conformal_rank, features, variant_target
-from reconvla_ur5.reliability.demo import heteroscedastic_data, true_quantile
+from reconvla_ur5.reliability.synthetic import heteroscedastic_data, true_quantile
 
 SMALL = dict(hidden=(32,), max_epochs=15)
 

@@ -1,13 +1,15 @@
-"""The Arm wrapper on the real twin: what it sends, what it refuses, how it halts and ends."""
+"""The Arm wrapper on the real twin: what it sends, what it refuses, how it halts and ends,
+what it reports to an operator and how it unlocks a protective stop."""
 
 import numpy as np
 import pytest
 
-from reconvla_ur5.control.build import make_arm
+from reconvla_ur5.robot.arm import make_arm
 from reconvla_ur5.control.config import load_config
-from reconvla_ur5.robot.arm import GRIP_COUNTS, RobotFault
+from reconvla_ur5.robot import interface as ur
+from reconvla_ur5.robot.arm import GRIP_COUNTS, ArmStatus, RobotFault
 from reconvla_ur5.robot.safety import UnsafeCommand
-from reconvla_ur5.sim.twin import Twin
+from reconvla_ur5.twin.twin import Twin
 
 
 @pytest.fixture
@@ -98,3 +100,27 @@ def test_interrupt_ends_the_stream_within_one_period_with_servo_stop(arm):
     assert not arm.receive.isProtectiveStopped()
     arm.resume()
     assert arm.hold(arm.read(), 5).ticks == 5
+
+
+def test_status_reports_the_controller_modes_and_the_protective_stop(arm):
+    assert arm.status() == ArmStatus(ur.ROBOT_MODE_RUNNING, ur.SAFETY_MODE_NORMAL, protective_stopped=False)
+    arm.control.triggerProtectiveStop()
+    assert arm.status() == ArmStatus(ur.ROBOT_MODE_RUNNING, ur.SAFETY_MODE_PROTECTIVE_STOP, protective_stopped=True)
+
+
+def test_unlock_protective_stop_clears_it_and_the_arm_runs_again(arm):
+    arm.control.triggerProtectiveStop()
+    arm.backend.dashboard.disconnect()  # a dropped dashboard connection is opened again
+    arm.unlock_protective_stop()
+    assert arm.status() == ArmStatus(ur.ROBOT_MODE_RUNNING, ur.SAFETY_MODE_NORMAL, protective_stopped=False)
+    assert arm.backend.dashboard.isConnected()
+    arm.start()  # the stop ended the program: start reuploads it
+    assert arm.send_action([0.01, 0, 0, 0, 0, 0, 0], arm.read(), ticks=2).ticks == 2
+
+
+def test_an_unlock_that_leaves_the_stop_in_place_raises(arm):
+    arm.control.triggerProtectiveStop()
+    arm.backend.dashboard.unlockProtectiveStop = lambda: None  # fault injection: the controller ignores it
+    with pytest.raises(RobotFault, match="still protective-stopped after unlockProtectiveStop") as err:
+        arm.unlock_protective_stop()
+    assert err.value.protective_stop and arm.status().protective_stopped

@@ -23,11 +23,6 @@ def dh_fk(q):
     return t
 
 
-@pytest.fixture(scope="module")
-def kin():
-    return Kinematics()
-
-
 @pytest.mark.parametrize("seed", range(5))
 def test_fk_matches_dh(kin, seed):
     q = np.random.default_rng(seed).uniform(-np.pi, np.pi, 6)

@@ -121,7 +121,7 @@ def test_unexpected_reply_raises_and_nack_is_false():
 def test_urcap_server_serves_the_twins_gripper_to_the_client():
     """The package's URCap server over the twin's gripper, driven by the client."""
     from reconvla_ur5.robot.robotiq import URCapServer
-    from reconvla_ur5.sim.twin import Twin
+    from reconvla_ur5.twin.twin import Twin
 
     with Twin() as twin:
         server = URCapServer(twin.gripper, "127.0.0.1", 0)

@@ -4,16 +4,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from reconvla_ur5.robot.kinematics import Kinematics
 from reconvla_ur5.robot.safety import (FAILURE, SAFE, WARNING, SafetyConfig, SafetyLayer, UnsafeCommand,
                                        check_sendable)
 
 Q_HOME = np.array([0.1, -1.4, 1.6, -1.8, -1.57, 0.2])
-
-
-@pytest.fixture(scope="module")
-def kin():
-    return Kinematics()
 
 
 def layer(kin, **kw):

@@ -5,7 +5,7 @@ import pytest
 import rtde_receive
 
 from reconvla_ur5.robot.ur_rtde_backend import URRTDEBackend
-from reconvla_ur5.sim.rtde_server.testing import start_twin_server
+from support.twin_server import start_twin_server
 
 
 def test_missing_urcap_socket_is_named_and_rtde_is_released():

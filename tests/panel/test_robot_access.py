@@ -1,0 +1,69 @@
+"""The panel reaches the robot only through the announced trial: the arm's own API (status,
+unlock) and the twin's scene — checked in its source and on a real twin scene."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+import reconvla_ur5.panel
+from reconvla_ur5.control.config import load_config
+from reconvla_ur5.control.operator import OperatorChannel, Trial
+from reconvla_ur5.envs.task_env import TaskEnv
+from reconvla_ur5.panel import protocol as p
+from reconvla_ur5.panel import server
+from reconvla_ur5.panel.server import Panel, twin_scene
+from reconvla_ur5.robot import interface as ur
+
+TASK = "wipes_near_red_cup"
+# What an Arm wraps (its backend and the backend's interfaces) and its command lock.
+ARM_INTERNALS = {"backend", "control", "receive", "dashboard", "gripper", "lock"}
+
+
+def test_the_panel_package_never_reaches_into_an_arm():
+    found = []
+    for path in sorted(Path(reconvla_ur5.panel.__file__).parent.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Attribute) and node.attr in ARM_INTERNALS:
+                found.append(f"{path.name}:{node.lineno}: .{node.attr}")
+    assert not found, "the panel must use the Arm's own API (Arm.status, Arm.unlock_protective_stop): " + \
+        ", ".join(found)
+
+
+@pytest.fixture
+def env():
+    e = TaskEnv(load_config())
+    e.reset(TASK, "standard", seed=0, render=False)
+    yield e
+    e.close()
+
+
+def test_snapshots_and_the_unlock_go_through_the_announced_arm_and_scene(env, tmp_path, monkeypatch):
+    channel = OperatorChannel()
+    panel = Panel(channel)  # not started: no page process, the snapshots are taken here
+    assert panel._snapshot().robot == {} and panel._snapshot().trial is None
+    with pytest.raises(RuntimeError, match="no robot connected yet"):
+        panel._act(p.Command(0, p.UNLOCK))
+
+    channel.begin_trial(Trial(name="t0", index=0, total=2, task=TASK, condition="standard", mode="cqr", k=4,
+                              seed=0, folder=tmp_path), arm=env.arm, scene=env.twin)
+    snap = panel._snapshot()
+    assert snap.robot == {"robot_mode": ur.ROBOT_MODE_RUNNING, "safety_mode": ur.SAFETY_MODE_NORMAL,
+                          "protective": False}
+    assert snap.trial == {"index": 0, "total": 2, "name": "t0", "task": TASK, "condition": "standard", "mode": "cqr",
+                          "k": 4, "seed": 0, "next_setup": "the twin lays out the next scene itself"}
+    assert snap.twin == twin_scene(env.twin)
+    assert set(snap.objects) == set(env.twin.object_names) and snap.twin_id == id(env.twin)
+    assert panel._snapshot().twin is None  # the scene's geometry is sent once per twin
+
+    env.arm.control.triggerProtectiveStop()
+    snap = panel._snapshot()
+    assert snap.robot["protective"] and snap.robot["safety_mode"] == ur.SAFETY_MODE_PROTECTIVE_STOP
+    assert snap.unlock[0] is False and "UR allows an unlock 5 s after the stop" in snap.unlock[1]
+    with pytest.raises(RuntimeError, match="UR allows an unlock"):
+        panel._act(p.Command(0, p.UNLOCK))
+    monkeypatch.setattr(server, "UNLOCK_DELAY_S", 0.0)  # the twin in-process does not model UR's delay
+    assert panel._snapshot().unlock == (True, "")
+    assert panel._act(p.Command(0, p.UNLOCK))[0] == "Protective stop unlocked"
+    assert not env.arm.status().protective_stopped
+    assert panel._snapshot().unlock == (False, "the robot is not protective-stopped")

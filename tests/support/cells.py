@@ -1,0 +1,38 @@
+"""A small random compact policy with matching calibration artifacts and a loop configuration
+naming them: the cell the CLI, campaign and report tests run on."""
+
+import numpy as np
+import torch
+
+from reconvla_ur5.control.config import DEFAULT_CONFIG
+from reconvla_ur5.policy.compact import CompactFlowConfig, CompactFlowPolicy
+from reconvla_ur5.reliability.cqr import CQR
+from reconvla_ur5.reliability.smd import SMD
+
+LATENT = 32
+
+
+def make_cell(root, smd_threshold=50.0, cqr_width=LATENT + 7):
+    """Checkpoint, CQR (dis + a cos variant), SMD and a loop config naming them, under ``root``."""
+    torch.manual_seed(0)
+    policy = CompactFlowPolicy(CompactFlowConfig(image_size=32, conv_channels=(8, 16), chunk_size=4, width=LATENT,
+                                                 expert_layers=1, heads=2, num_steps=3))
+    policy.normalizer.action_std.fill_(0.005)
+    policy.save(root / "ckpt")
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(600, cqr_width)).astype(np.float32)
+    d = np.abs(x[:, -7:-1]).sum(axis=1) * 0.01
+    CQR(max_epochs=2, hidden=(8,)).fit(x[:400], d[:400]).calibrate(x[400:], d[400:]).save(root / "cqr")
+    CQR(max_epochs=2, hidden=(8,), variant="cos").fit(x[:400], d[:400] / 10).calibrate(
+        x[400:], d[400:] / 10).save(root / "cqr-cos")
+    home = np.array([0.45, 0.0, 0.30, np.sqrt(0.5), -np.sqrt(0.5), 0.0, 0.0, 0.0])
+    smd = SMD.fit(home + rng.normal(0, [0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05, 0.3], size=(500, 8)))
+    smd.threshold = smd_threshold
+    smd.save(root / "smd")
+    text = DEFAULT_CONFIG.read_text()
+    for old, new in (('"../checkpoints/sim"', f'"{root / "ckpt"}"'), ('"../calibration/sim/cqr"', f'"{root / "cqr"}"'),
+                     ('"../calibration/sim/smd"', f'"{root / "smd"}"')):
+        assert old in text
+        text = text.replace(old, new)
+    (root / "sim.toml").write_text(text)
+    return root
