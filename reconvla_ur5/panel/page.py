@@ -30,7 +30,7 @@ from scipy.spatial.transform import Rotation
 from reconvla_ur5.conventions import CAMERAS
 from reconvla_ur5.panel import protocol as p
 from reconvla_ur5.panel.feed import candidate_paths, series
-from reconvla_ur5.panel.security import token_matches
+from reconvla_ur5.access import token_matches
 from reconvla_ur5.robot import interface as ur
 
 log = logging.getLogger(__name__)

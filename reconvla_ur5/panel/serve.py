@@ -19,7 +19,7 @@ import argparse
 import sys
 import time
 
-from reconvla_ur5.panel.security import require_token_for
+from reconvla_ur5.access import require_token_for
 
 
 class RunAborted(RuntimeError):

@@ -33,7 +33,7 @@ from reconvla_ur5.panel import protocol as p
 from reconvla_ur5.panel.feed import PanelFeed
 from reconvla_ur5.panel.page import HEAVY_PERIOD_S, run_page
 from reconvla_ur5.panel.protocol import Choices, RunSettings
-from reconvla_ur5.panel.security import require_token_for
+from reconvla_ur5.access import require_token_for
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ from reconvla_ur5.control.operator import DecisionView, OperatorChannel
 from reconvla_ur5.control.records import StepRecord
 from reconvla_ur5.panel.feed import PanelFeed, candidate_paths, series
 from reconvla_ur5.panel.page import bound_colours
-from reconvla_ur5.panel.security import is_loopback, require_token_for, token_matches
+from reconvla_ur5.access import is_loopback, require_token_for, token_matches
 
 
 def test_loopback_addresses():
