@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-policy": ("reconvla_ur5.jobs.train_policy:main", "train the compact sim policy"),
     "evaluate-policy": ("reconvla_ur5.jobs.evaluate_policy:main",
                         "closed-loop success of policy checkpoints on the twin; keep the best"),
+    "serve-policy": ("reconvla_ur5.jobs.serve_policy:main",
+                     "serve the configured policy over websockets (the GPU host of a remote split)"),
     "twin-server": ("reconvla_ur5.jobs.twin_server:main",
                     "serve the twin over RTDE, dashboard and script ports"),
     "calibrate": ("reconvla_ur5.jobs.calibrate:main",

@@ -138,7 +138,7 @@ def evaluate(checkpoints: list[Path], tasks: list[str], episodes: int, seed: int
              config: Path, mode: str = "default", k: int | None = None, actions_per_decision: int | None = None,
              max_steps: int | None = None, workers: int = 1, progress: bool = True) -> dict[str, dict]:
     """Evaluate every checkpoint; returns ``{checkpoint name: closed_loop summary}``."""
-    from reconvla_ur5.files import write_json_atomic
+    from reconvla_ur5.files import sha256_file, write_json_atomic
 
     names = [Path(c).resolve().name for c in checkpoints]
     if len(set(names)) != len(names):
@@ -148,7 +148,7 @@ def evaluate(checkpoints: list[Path], tasks: list[str], episodes: int, seed: int
                 "condition": "standard", "smd_gate": False, "seeds": [seed, seed + episodes - 1],
                 "task_names": list(tasks)}
     results: dict[str, dict] = {}
-    digests = {name: _weights_sha256(ckpt) for ckpt, name in zip(checkpoints, names, strict=True)}
+    digests = {name: sha256_file(Path(ckpt) / "model.safetensors") for ckpt, name in zip(checkpoints, names, strict=True)}
     jobs = []
     for ckpt, name in zip(checkpoints, names, strict=True):
         done = out / name / RESULT_FILE
@@ -209,12 +209,6 @@ def evaluate(checkpoints: list[Path], tasks: list[str], episodes: int, seed: int
         write_json_atomic(out / name / RESULT_FILE, summary)
         results[name] = summary
     return {n: results[n] for n in names}
-
-
-def _weights_sha256(checkpoint: Path) -> str:
-    import hashlib
-
-    return hashlib.sha256((Path(checkpoint) / "model.safetensors").read_bytes()).hexdigest()
 
 
 def keep_best(checkpoints: list[Path], results: dict[str, dict], dest: Path) -> Path:

@@ -30,7 +30,8 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from reconvla_ur5.campaign.spec import CampaignSpec, Cell, trial_seed  # noqa: E402
 from reconvla_ur5.campaign.store import CampaignStore, trial_name  # noqa: E402
-from reconvla_ur5.conventions import STATE_DIM  # noqa: E402
+from reconvla_ur5.conventions import ACTION_DIM  # noqa: E402
+from reconvla_ur5.files import sha256_file  # noqa: E402
 
 SCORES_JSON = "scores.json"
 
@@ -58,22 +59,13 @@ def cell_config(base, cell: Cell, k: int | None):
     return cfg.replace("safety", mode=cell.safety) if cell.safety else cfg
 
 
-def _sha256(path: Path) -> str | None:
-    if not path.is_file():
-        return None
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
 
 def _artifact_sha256(folder: Path | None, stem: str) -> str | None:
     """One digest over ``stem.json`` and ``stem.safetensors`` (the threshold and the offset
     live in the JSON, the weights and statistics in the safetensors)."""
     if folder is None or not (folder / f"{stem}.safetensors").is_file():
         return None
-    return hashlib.sha256("".join(str(_sha256(folder / f"{stem}{ext}")) for ext in (".json", ".safetensors"))
+    return hashlib.sha256("".join(str(sha256_file(folder / f"{stem}{ext}")) for ext in (".json", ".safetensors"))
                           .encode()).hexdigest()
 
 
@@ -89,7 +81,7 @@ def check_same_artifacts(stored: dict, now: dict, root: Path) -> None:
 def check_artifacts(spec: CampaignSpec) -> dict:
     """Load everything every cell needs and check the widths agree; returns the provenance
     (paths, sha256, threshold) for ``campaign.json``. Raises ``ValueError`` naming the file."""
-    from reconvla_ur5.control.build import load_policy, load_reliability
+    from reconvla_ur5.control.build import check_parts, load_policy, load_reliability
     from reconvla_ur5.reliability.cqr import CQR
 
     base = base_config(spec.to_json())
@@ -97,29 +89,24 @@ def check_artifacts(spec: CampaignSpec) -> dict:
     latent = int(policy.latent_dim)
     threshold = None
     for cell in spec.cells:
-        cqr, smd, threshold_c = load_reliability(cell_config(base, cell, spec.k))
+        cfg = cell_config(base, cell, spec.k)
+        cqr, smd, threshold_c = load_reliability(cfg)
         threshold = threshold if threshold_c is None else threshold_c
-        if cqr is not None and cqr.feature_width != latent + 7:
-            raise ValueError(f"{base.reliability.cqr / 'cqr.json'}: feature width {cqr.feature_width} does not "
-                             f"match the policy's latent width {latent} + 7 = {latent + 7} "
-                             f"({base.policy.checkpoint}); recalibrate with `reconvla-ur5 calibrate cqr`")
-        if smd is not None and smd.width != STATE_DIM:
-            raise ValueError(f"{base.reliability.smd / 'smd.json'}: width {smd.width}; the loop's state is "
-                             f"{STATE_DIM}-D [x, y, z, qx, qy, qz, qw, grip]")
+        check_parts(cfg, policy, cqr, smd)
     for name, folder in spec.scorers.items():
         for f in ("cqr.json", "cqr.safetensors"):
             if not (folder / f).is_file():
                 raise ValueError(f"{spec.source}: [scorers] {name}: {folder / f} missing; produce it with "
                                  f"`reconvla-ur5 calibrate cqr --variant ... --out {folder}`")
         model = CQR.load(folder)
-        if model.feature_width != latent + 7:
+        if model.feature_width != latent + ACTION_DIM:
             raise ValueError(f"{folder / 'cqr.json'}: feature width {model.feature_width} does not match the "
-                             f"policy's latent width {latent} + 7 = {latent + 7} ([scorers] {name})")
+                             f"policy's latent width {latent} + {ACTION_DIM} = {latent + ACTION_DIM} ([scorers] {name})")
     ckpt = base.policy.checkpoint
     weights = sorted(ckpt.glob("*.safetensors")) if ckpt and ckpt.is_dir() else []
     r = base.reliability
     return {"policy": {"kind": base.policy.kind, "checkpoint": str(ckpt),
-                       "sha256": {w.name: _sha256(w) for w in weights}},
+                       "sha256": {w.name: sha256_file(w) for w in weights}},
             "cqr": {"folder": str(r.cqr), "sha256": _artifact_sha256(r.cqr, "cqr")},
             "smd": {"folder": str(r.smd), "sha256": _artifact_sha256(r.smd, "smd")},
             "scorers": {n: {"folder": str(f), "sha256": _artifact_sha256(f, "cqr")}

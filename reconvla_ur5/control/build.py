@@ -53,8 +53,23 @@ def load_reliability(cfg: LoopConfig):
 
 
 def load_policy(cfg: LoopConfig):
-    """The configured policy from its checkpoint folder."""
+    """The configured policy: from its checkpoint folder, or connected to its server."""
     p = cfg.policy
+    if p.kind == "remote":
+        from reconvla_ur5.policy.remote.client import RemotePolicy, check_compatible
+
+        try:
+            policy = RemotePolicy(p.host, p.port, token=p.token, timeout_s=p.timeout_s,
+                                  connect_timeout_s=p.connect_timeout_s, latent_steps=p.latent_steps)
+        except RuntimeError as err:  # unreachable: a clear line, like a missing checkpoint
+            raise ConnectionError(f"{cfg.source}: [policy] {err}") from None
+        try:
+            check_compatible(policy.metadata, cameras=cfg.loop.cameras, expect_sha256=p.sha256,
+                             source=f"{cfg.source}: [policy] {policy.uri}")
+        except ValueError:
+            policy.close()
+            raise
+        return policy
     if p.kind == "compact":
         from reconvla_ur5.policy.compact import CONFIG_FILE, WEIGHTS_FILE, CompactFlowPolicy
 
@@ -98,6 +113,21 @@ def open_ur5(cfg: LoopConfig):
         backend.disconnect()
         raise
     return backend, cameras
+
+
+def check_parts(cfg: LoopConfig, policy, cqr, smd) -> None:
+    """The loaded parts fit each other: the CQR model's feature width is the policy's latent
+    width plus the action's, the SMD statistics are of the loop's state."""
+    from reconvla_ur5.conventions import ACTION_DIM, STATE_DIM
+
+    latent = int(policy.latent_dim)
+    if cqr is not None and cqr.feature_width != latent + ACTION_DIM:
+        raise ValueError(f"{cfg.reliability.cqr / 'cqr.json'}: feature width {cqr.feature_width} does not match the "
+                         f"policy's latent width {latent} + {ACTION_DIM} = {latent + ACTION_DIM}; recalibrate with "
+                         f"`reconvla-ur5 calibrate cqr`")
+    if smd is not None and smd.width != STATE_DIM:
+        raise ValueError(f"{cfg.reliability.smd / 'smd.json'}: width {smd.width}; the loop's state is "
+                         f"{STATE_DIM}-D [x, y, z, qx, qy, qz, qw, grip]")
 
 
 def open_cell(cfg: LoopConfig):

@@ -7,7 +7,8 @@ Sections (every key optional; defaults are the dataclasses below)::
     [kinematics]   base_frame, tool_frame, tcp_offset (x, y, z, rx, ry, rz in the tool frame;
                    robot.kinematics.KinematicsConfig)
     [safety]       mode = "enforce" | "observe", clamps and zone thresholds (robot.safety.SafetyConfig)
-    [policy]       kind = "compact" | "pi0", checkpoint (folder)
+    [policy]       kind = "compact" | "pi0", checkpoint (folder); or kind = "remote", host, port,
+                   token, timeout_s, connect_timeout_s, latent_steps, sha256 (docs/remote-policy.md)
     [reliability]  mode = "default" | "random" | "mean" | "cqr", k, cqr (folder), smd (folder),
                    smd_gate, smd_threshold (overrides the artifact's)
     [loop]         decision_dt_s, actions_per_decision, max_frame_age_s, decision_timeout_s,
@@ -34,7 +35,7 @@ from reconvla_ur5.robot.kinematics import KinematicsConfig
 from reconvla_ur5.robot.safety import Envelope, SafetyConfig
 
 ROBOT_KINDS = ("twin", "ur5")
-POLICY_KINDS = ("compact", "pi0")
+POLICY_KINDS = ("compact", "pi0", "remote")
 ON_HALT = ("abort", "wait")
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CONFIG = REPO_ROOT / "configs" / "sim.toml"
@@ -58,8 +59,21 @@ class RobotConfig:
 
 @dataclass(frozen=True)
 class PolicyConfig:
+    """``compact`` / ``pi0``: a checkpoint folder loaded in this process. ``remote``: a policy
+    served by ``reconvla-ur5 serve-policy`` on ``host:port`` (``token`` when it binds beyond
+    loopback); a decision later than ``timeout_s`` holds the arm, ``connect_timeout_s``
+    bounds the first connection; ``latent_steps`` latents per chunk travel (the loop scores
+    the first); ``sha256``, when set, is the checkpoint the server must serve."""
+
     kind: str = "compact"
     checkpoint: Path | None = None
+    host: str = "127.0.0.1"
+    port: int = 8765
+    token: str | None = None
+    timeout_s: float = 2.0
+    connect_timeout_s: float = 10.0
+    latent_steps: int = 1
+    sha256: str | None = None
 
 
 @dataclass(frozen=True)
@@ -139,6 +153,16 @@ class LoopConfig:
             raise ValueError(f"{where}: [robot] host: the ur5 backend needs the controller's IP address")
         if self.policy.kind not in POLICY_KINDS:
             raise ValueError(f"{where}: [policy] kind: expected one of {POLICY_KINDS}, got {self.policy.kind!r}")
+        p = self.policy
+        if p.kind == "remote":
+            if not (isinstance(p.port, int) and 0 < p.port < 65536):
+                raise ValueError(f"{where}: [policy] port: expected 1..65535, got {p.port!r}")
+            for name in ("timeout_s", "connect_timeout_s"):
+                value = getattr(p, name)
+                if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                    raise ValueError(f"{where}: [policy] {name}: expected a positive number of seconds, got {value!r}")
+            if not (isinstance(p.latent_steps, int) and p.latent_steps >= 1):
+                raise ValueError(f"{where}: [policy] latent_steps: expected a positive integer, got {p.latent_steps!r}")
         r = self.reliability
         if r.mode not in SELECTION_MODES:
             raise ValueError(f"{where}: [reliability] mode: expected one of {SELECTION_MODES}, got {r.mode!r}")

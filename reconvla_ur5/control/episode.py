@@ -148,7 +148,7 @@ def run_episodes(cfg, *, task_name: str, condition: str, episodes: int, seed: in
     episode (with a ``close()``)."""
     import torch
 
-    from reconvla_ur5.control.build import load_policy, load_reliability, open_cell
+    from reconvla_ur5.control.build import check_parts, load_policy, load_reliability, open_cell
     from reconvla_ur5.envs.tasks import load_task
     from reconvla_ur5.files import write_json_atomic
 
@@ -158,6 +158,11 @@ def run_episodes(cfg, *, task_name: str, condition: str, episodes: int, seed: in
     # Load everything that can be missing before touching the robot.
     cqr, smd, threshold = load_reliability(cfg)
     policy = load_policy(cfg)
+    try:
+        check_parts(cfg, policy, cqr, smd)
+    except ValueError:
+        _close(policy)
+        raise
     operator = operator if operator is not None else OperatorChannel()
     summary = {"command": command, "config": cfg.source, "robot": cfg.robot.kind, "safety_mode": cfg.safety.mode,
                "smd_gate": cfg.reliability.smd_gate, "smd_threshold": threshold, "k": cfg.reliability.k,
@@ -189,7 +194,15 @@ def run_episodes(cfg, *, task_name: str, condition: str, episodes: int, seed: in
             write_json_atomic(out / "summary.json", summary)
     finally:
         cell.close()
+        _close(policy)
     return summary
+
+
+def _close(policy) -> None:
+    """Release what a policy holds beyond memory (a remote policy's connection)."""
+    close = getattr(policy, "close", None)
+    if close is not None:
+        close()
 
 
 def describe(summary: dict) -> str:

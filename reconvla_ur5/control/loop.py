@@ -33,7 +33,7 @@ from reconvla_ur5.control.config import LoopTiming
 from reconvla_ur5.control.operator import Answer, DecisionView, LoopStatus, OperatorChannel, Request
 from reconvla_ur5.control.records import EpisodeResult, EpisodeWriter, StepRecord, aggregate
 from reconvla_ur5.control.watchdog import Watchdog
-from reconvla_ur5.policy.protocol import Candidates, Observation, Policy
+from reconvla_ur5.policy.protocol import Candidates, Observation, Policy, PolicyTimeout
 from reconvla_ur5.reliability.cqr import features
 from reconvla_ur5.reliability.selection import select
 from reconvla_ur5.robot.arm import Arm, RobotFault, RobotState, Sent, ticks_for_step
@@ -316,6 +316,9 @@ class ControlLoop:
             return
         try:
             d = self.decide(obs, ep.generator, ep.rng)
+        except PolicyTimeout as err:  # no new motion this step; the next one asks again
+            r.event, r.detail = rec.EVENT_POLICY_TIMEOUT, str(err)
+            return
         except (RuntimeError, ValueError) as err:
             raise _EndEpisode(f"policy_error: {type(err).__name__}: {err}", fault=True) from err
         if ep.watchdog.expired:

@@ -20,6 +20,7 @@ from reconvla_ur5.files import json_safe, write_json_atomic
 EVENT_STALE_FRAME = "hold:stale_frame"
 EVENT_NO_VALID_CANDIDATE = "hold:no_valid_candidate"
 EVENT_REFUSED = "hold:refused_by_safety"
+EVENT_POLICY_TIMEOUT = "hold:policy_timeout"
 EVENT_SMD_HALT = "halt:smd"
 EVENT_FAULT = "fault"
 # Stops a panel asked for (reconvla_ur5.control.operator.OperatorChannel.request).

@@ -43,6 +43,10 @@ class Candidates:
     timings_s: dict[str, float]
 
 
+class PolicyTimeout(TimeoutError):
+    """A decision missed its deadline (a remote policy): the loop holds the arm and asks again."""
+
+
 @runtime_checkable
 class Policy(Protocol):
     """A flow-matching VLA policy: π0 on the real arm, the compact sim policy on the twin."""

@@ -1,0 +1,177 @@
+"""The robot PC's half of the remote split: a :class:`~reconvla_ur5.policy.protocol.Policy`
+whose ``sample`` runs on a policy server (``reconvla-ur5 serve-policy``).
+
+The loop, CQR and SMD do not change: ``sample`` returns the same :class:`Candidates` as the
+policy in-process would — the caller's generator state travels to the server and back, so
+the noise is the same draw — with the latents of the first ``latent_steps`` actions of each
+chunk (the loop scores the first; π0's K = 10 full latents would be ≈ 2 MB per decision in
+float32, the first action's 40 kB). ``timings_s`` adds ``round_trip``, ``network`` (round
+trip minus the server's time), ``encode`` and ``decode`` (this side) to the server's.
+
+Faults: a reply later than ``timeout_s`` raises :class:`PolicyTimeout` (the loop holds the
+arm and asks again; the late reply is dropped when it comes); a server that is gone raises
+:class:`PolicyUnavailable` after reconnecting with backoff for at most ``timeout_s`` (the
+loop ends the episode); an error reply raises :class:`RemotePolicyError`.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from reconvla_ur5.conventions import ACTION_DIM, STATE_DIM
+from reconvla_ur5.policy.protocol import Candidates, Observation, PolicyTimeout
+from reconvla_ur5.policy.remote.wire import DEFAULT_MAX_MESSAGE_BYTES, PROTOCOL, Metadata, WireError, pack, unpack
+
+BACKOFF_S = (0.05, 0.1, 0.2, 0.5, 1.0)
+
+
+class PolicyUnavailable(RuntimeError):
+    """The policy server cannot be reached (refused, closed, or gone mid-decision)."""
+
+
+class RemotePolicyError(RuntimeError):
+    """The server answered a decision with an error (the policy raised, or it refused the request)."""
+
+
+class RemotePolicy:
+    """A policy on ``ws://host:port``; connects (and checks the metadata) on construction."""
+
+    def __init__(self, host: str, port: int, *, token: str | None = None, timeout_s: float = 2.0,
+                 connect_timeout_s: float = 10.0, latent_steps: int = 1,
+                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+        self.uri, self.token, self.timeout_s = f"ws://{host}:{port}", token, float(timeout_s)
+        self.latent_steps, self.max_message_bytes = int(latent_steps), int(max_message_bytes)
+        self._ws, self._next_id = None, 0
+        self.metadata = self._connect(connect_timeout_s)
+        self.chunk_size, self.latent_dim = self.metadata.chunk_size, self.metadata.latent_dim
+        self.cameras = self.metadata.cameras
+        if not 1 <= self.latent_steps <= self.chunk_size:
+            raise ValueError(f"latent_steps: expected 1..{self.chunk_size} (the served chunk), got {latent_steps}")
+
+    # ------------------------------------------------------------------ connection
+    def _connect(self, budget_s: float) -> Metadata:
+        """Open the connection, say hello, read the metadata; retries with backoff for
+        ``budget_s``. A refusal by the server (token, protocol) is final: ``ValueError``."""
+        from websockets.exceptions import ConnectionClosed
+        from websockets.sync.client import connect
+
+        deadline, attempt, last = time.monotonic() + budget_s, 0, None
+        while True:
+            try:
+                ws = connect(self.uri, open_timeout=max(0.1, deadline - time.monotonic()),
+                             max_size=self.max_message_bytes, compression=None)
+                ws.send(pack({"type": "hello", "protocol": PROTOCOL, "token": self.token}))
+                reply = unpack(ws.recv(timeout=max(0.1, deadline - time.monotonic())))
+                if reply["type"] == "error":
+                    ws.close()
+                    raise ValueError(f"policy server {self.uri}: {reply.get('error')}")
+                meta = Metadata.from_wire(reply)
+                self._ws = ws
+                return meta
+            except (OSError, TimeoutError, ConnectionClosed, WireError) as err:
+                last = err
+            wait = BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)]
+            attempt += 1
+            if time.monotonic() + wait > deadline:
+                raise PolicyUnavailable(f"policy server {self.uri} unreachable: {type(last).__name__}: {last}")
+            time.sleep(wait)
+
+    def _ensure_connected(self) -> None:
+        if self._ws is not None:
+            return
+        meta = self._connect(self.timeout_s)
+        if meta != self.metadata:  # a restarted server must serve the same policy
+            self.close()
+            raise PolicyUnavailable(f"policy server {self.uri} now serves another policy "
+                                    f"(sha256 {meta.checkpoint_sha256[:12]}, was {self.metadata.checkpoint_sha256[:12]})")
+
+    def _drop(self) -> None:
+        if self._ws is not None:
+            try:
+                self._ws.close()
+            except Exception:  # already gone
+                pass
+        self._ws = None
+
+    def close(self) -> None:
+        self._drop()
+
+    # ------------------------------------------------------------------ requests
+    def _call(self, message: dict) -> tuple[dict, float]:
+        """Send ``message`` with a fresh id and wait for the reply with that id (dropping
+        late replies to earlier ones); ``(reply, round trip s)``."""
+        from websockets.exceptions import ConnectionClosed
+
+        self._ensure_connected()
+        self._next_id += 1
+        message["id"] = msg_id = self._next_id
+        t0 = time.perf_counter()
+        try:
+            self._ws.send(pack(message))
+            while True:
+                remaining = self.timeout_s - (time.perf_counter() - t0)
+                if remaining <= 0:
+                    raise TimeoutError
+                reply = unpack(self._ws.recv(timeout=remaining))
+                if reply.get("id") == msg_id:
+                    break
+        except TimeoutError:
+            raise PolicyTimeout(f"policy server {self.uri}: no reply within {self.timeout_s:.3f} s") from None
+        except (ConnectionClosed, OSError) as err:
+            self._drop()
+            raise PolicyUnavailable(f"policy server {self.uri} lost: {type(err).__name__}: {err}") from None
+        if reply["type"] == "error":
+            raise RemotePolicyError(f"policy server {self.uri}: {reply.get('error')}")
+        return reply, time.perf_counter() - t0
+
+    def reset(self) -> None:
+        """Start of an episode: reconnect if the server was lost, reset its policy."""
+        self._call({"type": "reset"})
+
+    def sample(self, observation: Observation, k: int, generator: torch.Generator) -> Candidates:
+        t0 = time.perf_counter()
+        obs = {"images": {c: np.ascontiguousarray(observation.images[c], dtype=np.uint8) for c in self.cameras},
+               "state": np.asarray(observation.state, dtype=np.float64), "instruction": observation.instruction,
+               "stamp_s": float(observation.stamp_s)}
+        message = {"type": "sample", "k": int(k), "latent_steps": self.latent_steps, "observation": obs,
+                   "generator_state": generator.get_state().numpy().tobytes()}
+        encode_s = time.perf_counter() - t0
+        reply, round_trip = self._call(message)
+        t1 = time.perf_counter()
+        try:
+            actions = np.array(reply["actions"], dtype=np.float32)
+            latents = np.array(reply["latents"], dtype=np.float32)
+            server_timings = {str(n): float(v) for n, v in reply["timings_s"].items()}
+            state = torch.frombuffer(bytearray(reply["generator_state"]), dtype=torch.uint8)
+        except (KeyError, TypeError, ValueError, AttributeError) as err:
+            raise RemotePolicyError(f"policy server {self.uri}: malformed candidates ({err})") from None
+        h = self.chunk_size
+        if actions.shape != (k, h, ACTION_DIM) or latents.shape != (k, self.latent_steps, self.latent_dim):
+            raise RemotePolicyError(f"policy server {self.uri}: candidates of shape {actions.shape} / "
+                                    f"{latents.shape}, expected ({k}, {h}, {ACTION_DIM}) / "
+                                    f"({k}, {self.latent_steps}, {self.latent_dim})")
+        generator.set_state(state)
+        timings = {**server_timings, "encode": encode_s, "round_trip": round_trip,
+                   "network": round_trip - server_timings.get("server_total", 0.0),
+                   "decode": time.perf_counter() - t1}
+        return Candidates(actions=actions, latents=latents, timings_s=timings)
+
+
+def check_compatible(meta: Metadata, *, cameras: tuple[str, ...], expect_sha256: str | None = None,
+                     source: str = "remote policy") -> None:
+    """Refuse a served policy that does not fit this cell: its state / action dims, the cameras
+    it reads, the checkpoint the configuration expects. (The CQR and SMD widths are checked
+    against ``latent_dim`` like any policy's: ``control.build.check_parts``.)"""
+    problems = []
+    if meta.state_dim != STATE_DIM or meta.action_dim != ACTION_DIM:
+        problems.append(f"state/action dims {meta.state_dim}/{meta.action_dim}, this cell uses {STATE_DIM}/{ACTION_DIM}")
+    missing = sorted(set(meta.cameras) - set(cameras))
+    if missing:
+        problems.append(f"it reads camera(s) {missing} that [loop] cameras {list(cameras)} lacks")
+    if expect_sha256 and meta.checkpoint_sha256 != expect_sha256:
+        problems.append(f"checkpoint sha256 {meta.checkpoint_sha256[:12]}…, [policy] sha256 expects {expect_sha256[:12]}…")
+    if problems:
+        raise ValueError(f"{source}: the served policy ({meta.kind}) does not fit: " + "; ".join(problems))
