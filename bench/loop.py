@@ -35,7 +35,8 @@ from reconvla_ur5.control.config import load_config  # noqa: E402
 from reconvla_ur5.reliability.cqr import CQR, features  # noqa: E402
 from reconvla_ur5.reliability.selection import select  # noqa: E402
 from reconvla_ur5.reliability.smd import SMD  # noqa: E402
-from reconvla_ur5.conventions import state_from_tcp_pose, target_from_action  # noqa: E402
+from reconvla_ur5.conventions import ACTION_DIM, POSE_DIMS, STATE_DIM, state_from_tcp_pose, target_from_action  # noqa: E402
+from reconvla_ur5.robot.ur5 import CONTROL_RATE_HZ  # noqa: E402
 from reconvla_ur5.twin.twin import Twin  # noqa: E402
 
 K, CHUNK = 10, 8
@@ -48,8 +49,8 @@ def percentiles_ms(samples_s) -> tuple[float, float, float]:
 
 def synthetic_cqr(width: int) -> CQR:
     rng = np.random.default_rng(0)
-    x = rng.normal(size=(3000, width + 7)).astype(np.float32)
-    d = np.abs(x[:, -7:-1]).sum(axis=1) * 0.01 + rng.exponential(0.01, size=3000)
+    x = rng.normal(size=(3000, width + ACTION_DIM)).astype(np.float32)
+    d = np.abs(x[:, width:width + POSE_DIMS]).sum(axis=1) * 0.01 + rng.exponential(0.01, size=3000)
     return CQR(max_epochs=2, seed=0).fit(x[:2000], d[:2000]).calibrate(x[2000:], d[2000:])
 
 
@@ -59,7 +60,7 @@ def load_or_fit(cfg, width: int):
     cqr = None
     if cqr_dir is not None and (cqr_dir / "cqr.json").is_file():
         shipped = CQR.load(cqr_dir)
-        if shipped.feature_width == width + 7:
+        if shipped.feature_width == width + ACTION_DIM:
             cqr, _ = shipped, notes.append(f"CQR: shipped {cqr_dir.relative_to(ROOT)} (width {width})")
     if cqr is None:
         cqr = synthetic_cqr(width)
@@ -69,7 +70,7 @@ def load_or_fit(cfg, width: int):
         notes.append(f"SMD: shipped {smd_dir.relative_to(ROOT)}")
     else:
         rng = np.random.default_rng(1)
-        smd = SMD.fit(rng.normal(size=(5000, 8)))
+        smd = SMD.fit(rng.normal(size=(5000, STATE_DIM)))
         smd.threshold = 4.0
         notes.append("SMD: fitted here on synthetic 8-D states")
     return cqr, smd, notes
@@ -84,7 +85,7 @@ def bench_overhead(cfg, width: int, decisions: int) -> tuple[dict, list[str]]:
     t = {"cqr": [], "select": [], "smd": [], "safety": []}
     sel_rng = np.random.default_rng(3)
     for _ in range(decisions):
-        actions = rng.normal(0, 0.01, size=(K, CHUNK, 7)).astype(np.float32)
+        actions = rng.normal(0, 0.01, size=(K, CHUNK, ACTION_DIM)).astype(np.float32)
         latents = rng.normal(size=(K, CHUNK, width)).astype(np.float32)
         t0 = time.perf_counter()
         bounds = cqr.score(features(latents[:, 0], actions[:, 0]), nonfinite="nan")
@@ -149,7 +150,7 @@ def main(argv=None) -> int:
     for width in (128, 1024):
         overhead[width], n = bench_overhead(cfg, width, args.decisions)
         notes += n
-    streams = [bench_stream(cfg, rate, args.stream_s) for rate in (125.0, 500.0)]
+    streams = [bench_stream(cfg, rate, args.stream_s) for rate in CONTROL_RATE_HZ.values()]
     load = os.getloadavg()
 
     lines = ["# Control-loop benchmark (`bench/loop.py`)", "",

@@ -23,10 +23,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from reconvla_ur5.conventions import ACTION_DIM, STATE_DIM
 from reconvla_ur5.reliability import CQR, SMD, features, select, smd_threshold_quantile
 from reconvla_ur5.reliability.synthetic import heteroscedastic_data
 
-K, L, STATE_DIM = 10, 1024, 8
+K, L = 10, 1024
 
 
 def _cpu_model() -> str:
@@ -67,7 +68,7 @@ def main(argv: list[str]) -> int:
     rng = np.random.default_rng(0)
     load_before = os.getloadavg()
 
-    x, d = heteroscedastic_data(args.fit_rows, L + 7, rng)
+    x, d = heteroscedastic_data(args.fit_rows, L + ACTION_DIM, rng)
     fits = {}
     for threads in args.fit_threads:
         cqr = CQR(num_threads=threads)
@@ -76,7 +77,7 @@ def main(argv: list[str]) -> int:
         fits[threads] = (time.perf_counter() - t0, cqr.history["epochs_run"],
                          cqr.history["best_epoch"])
     del x, d
-    x_cal, d_cal = heteroscedastic_data(2000, L + 7, rng)
+    x_cal, d_cal = heteroscedastic_data(2000, L + ACTION_DIM, rng)
     cqr.calibrate(x_cal, d_cal)
 
     expert = rng.standard_normal((5000, STATE_DIM))
@@ -84,7 +85,7 @@ def main(argv: list[str]) -> int:
     smd.threshold = smd_threshold_quantile(smd.score(rng.standard_normal((2000, STATE_DIM))))
 
     latents = rng.standard_normal((K, L)).astype(np.float32)
-    actions = rng.normal(0, 0.01, (K, 1, 7))  # (K, H=1, 7) chunks at the executed step
+    actions = rng.normal(0, 0.01, (K, 1, ACTION_DIM))  # (K, H=1, 7) chunks at the executed step
     state = rng.standard_normal(STATE_DIM)
     feats = features(latents, actions[:, 0])
     scores = cqr.score(feats)
@@ -113,7 +114,7 @@ def main(argv: list[str]) -> int:
         f"{platform.python_version()}, torch {torch.__version__}, numpy {np.__version__}. "
         f"`torch.set_num_threads(1)` for the per-decision path.",
         "",
-        f"## Per decision (K = {K} candidates, L = {L}, features {L + 7}; {args.reps} repetitions "
+        f"## Per decision (K = {K} candidates, L = {L}, features {L + ACTION_DIM}; {args.reps} repetitions "
         f"after 200 warm-up calls)",
         "",
         "CQR model: default settings, MLP 1031 → 128 → 128 → 1 (ReLU), standardisation as "
@@ -140,7 +141,7 @@ def main(argv: list[str]) -> int:
         ]
     lines += [
         "",
-        f"## CQR fit, {args.fit_rows} × {L + 7} rows (synthetic heteroscedastic data), default "
+        f"## CQR fit, {args.fit_rows} × {L + ACTION_DIM} rows (synthetic heteroscedastic data), default "
         "settings",
         "",
         "Adam, batch 512, lr 1e-3, 10 % held out for early stopping (patience 3, at most 20 "

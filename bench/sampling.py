@@ -27,6 +27,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from reconvla_ur5.conventions import CAMERAS  # noqa: E402
 from reconvla_ur5.policy.pi0 import Pi0Adapter  # noqa: E402
 from reconvla_ur5.policy.pi0_arch import build_pi0_policy  # noqa: E402
 from reconvla_ur5.policy.pi0_io import Pi0IOMap  # noqa: E402
@@ -47,7 +48,7 @@ REPO = Path(__file__).resolve().parents[1]
 def bench_observation() -> Observation:
     rng = np.random.default_rng(0)
     return Observation(images={name: rng.integers(0, 256, (128, 128, 3), dtype=np.uint8)
-                               for name in ("scene", "wrist")},
+                               for name in CAMERAS},
                        state=np.array([0.45, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0, 0.5]),
                        instruction="put the red cube near the blue bowl")
 

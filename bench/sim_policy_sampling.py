@@ -1,7 +1,7 @@
 """K = 10 shared-prefix sampling of two compact-policy checkpoints, side by side on one thread.
 
-    git worktree add /tmp/old 4f7712c   # e.g. the first compact policy, as a baseline
-    .venv/bin/python bench/sim_policy_sampling.py --baseline /tmp/old/checkpoints/sim \
+    git worktree add ../old-checkout 4f7712c   # e.g. the first compact policy, as a baseline
+    .venv/bin/python bench/sim_policy_sampling.py --baseline ../old-checkout/checkpoints/sim \
         --baseline-label "checkpoints/sim at 4f7712c" --candidate checkpoints/sim
 
 The two are called alternately (ABAB...) on the same observations (twin frames of one

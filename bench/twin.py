@@ -24,7 +24,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from reconvla_ur5.twin.scene import CAMERAS, ObjectSpec, SceneOptions, build_scene  # noqa: E402
+from reconvla_ur5.conventions import CAMERAS  # noqa: E402
+from reconvla_ur5.robot.ur5 import CONTROL_RATE_HZ  # noqa: E402
+from reconvla_ur5.twin.scene import ObjectSpec, SceneOptions, build_scene  # noqa: E402
 from reconvla_ur5.twin.twin import Twin  # noqa: E402
 
 # Four tabletop objects, as a task scene has.
@@ -58,7 +60,7 @@ def _movel(twin: Twin, t_end: float) -> None:
 def _servol(twin: Twin, t_end: float) -> None:
     c, r = twin.control, twin.receive
     home = r.getActualTCPPose()
-    period = 1.0 / 125.0
+    period = 1.0 / CONTROL_RATE_HZ["cb"]
     while twin.sim_time_s < t_end:
         t0 = c.initPeriod()
         y = 0.1 * np.sin(2 * np.pi * 0.5 * twin.sim_time_s)

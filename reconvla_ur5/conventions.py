@@ -35,7 +35,8 @@ from scipy.spatial.transform import Rotation
 ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "grip")
 STATE_NAMES = ("x", "y", "z", "qx", "qy", "qz", "qw", "grip")
 ACTION_DIM, STATE_DIM = len(ACTION_NAMES), len(STATE_NAMES)
-POSE_DIMS = 6  # the pose-delta part of an action; index 6 is the grip command
+POSE_DIMS = 6  # the pose-delta part of an action; after it comes the grip command
+GRIP_INDEX = ACTION_NAMES.index("grip")
 CAMERAS = ("scene", "wrist")
 # The sim cell's home orientation (twin.constants.HOME_Q_RAD): tool z along -z of the base,
 # the gripper's closing axis along -y; a rotation by π about (1, -1, 0)/√2.

@@ -1,17 +1,21 @@
-"""Reading and writing the project's data files (TOML configuration, JSON records).
+"""Reading and writing the project's data files (TOML configuration, JSON records, artifact folders).
 
 One place for the two rules of docs/conventions.md's "What bad input gets": a file that is missing or
-malformed is a one-line ``ValueError`` naming it, and a file is written through a temporary
-name and renamed, so a reader never sees half of it.
+malformed is a one-line ``ValueError`` naming it, and a file or folder is written through a
+temporary name and renamed, so a reader never sees half of it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
 import os
+import shutil
+import tempfile
 import tomllib
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +71,38 @@ def write_json_atomic(path: str | Path, data, *, indent: int = 2, durable: bool 
         finally:
             os.close(dir_fd)
     return path
+
+
+@contextlib.contextmanager
+def atomic_folder(out: Path) -> Iterator[Path]:
+    """An artifact folder that appears complete or not at all: yield a temporary sibling of
+    ``out`` to write into; on success it replaces ``out``.
+
+    On any exception the temporary folder is removed and ``out`` is left as it was. An
+    existing ``out`` is moved aside first and deleted only after the new folder is in place,
+    so a crash between the two renames leaves the old artifact under a dot-name, never a
+    half-written one under ``out``.
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        os.rmdir(old)
+        os.replace(out, old)
+    os.replace(tmp, out)
+    # mkdtemp/mkstemp make 0700 folders and 0600 files; artifacts are meant to be read by all.
+    os.chmod(out, 0o755)
+    for path in out.rglob("*"):
+        os.chmod(path, 0o755 if path.is_dir() else 0o644)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def sha256_file(path: str | Path) -> str | None:

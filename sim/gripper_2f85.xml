@@ -2,7 +2,7 @@
      primitives. Frame: origin on the tool flange (UR tool0), z = approach direction,
      fingers close along x. One motor on the left finger; the right finger mirrors it
      through an equality constraint (the real linkage couples them). The controller in
-     reconvla_ur5/sim/controller.py closes the force/position loop on the motor.
+     reconvla_ur5/twin/controller.py closes the force/position loop on the motor.
      Fingers 55 mm from the palm to the tips, pads on the last 34 mm. Site "tcp": the centre
      between the fingertips (the default TCP), 0.145 m from the flange. -->
 <mujoco model="gripper_2f85">

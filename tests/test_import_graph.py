@@ -92,3 +92,18 @@ def test_the_library_never_imports_the_command_modules():
                        if unit(module_name(p)) != "jobs"
                        and any(unit(m) == "jobs" for m in imported_modules(p)))
     assert offenders == [], f"library modules importing reconvla_ur5.jobs: {offenders}"
+
+
+def test_command_line_entry_points_live_in_jobs_only():
+    """``main`` functions and ``__main__`` blocks belong to the command modules (and cli.py)."""
+    offenders = []
+    for path in PACKAGE.rglob("*.py"):
+        if unit(module_name(path)) in ("jobs", "cli"):
+            continue
+        tree = ast.parse(path.read_text())
+        for node in tree.body:
+            if isinstance(node, ast.FunctionDef) and node.name == "main":
+                offenders.append(f"{module_name(path)}.main")
+            if isinstance(node, ast.If) and "__main__" in ast.dump(node.test):
+                offenders.append(f"{module_name(path)}: __main__ block")
+    assert offenders == [], f"command-line entry points outside reconvla_ur5.jobs: {offenders}"

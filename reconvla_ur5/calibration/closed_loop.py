@@ -14,17 +14,14 @@ since they start from the same state.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the first mujoco import
+import numpy as np
 
-import numpy as np  # noqa: E402
+from reconvla_ur5.conventions import ACTION_DIM
+from reconvla_ur5.policy.protocol import Observation, Policy
 
-from reconvla_ur5.conventions import ACTION_DIM  # noqa: E402
-from reconvla_ur5.policy.protocol import Observation, Policy  # noqa: E402
-
-from .cqr import DTau, frame_generator  # noqa: E402
+from .cqr import DTau, frame_generator
 
 # Scene ids of tasks are spaced by this, so a group id names (task, layout) uniquely.
 _GROUP_STRIDE = 100_000

@@ -23,12 +23,12 @@ import numpy as np
 import torch
 
 from reconvla_ur5.conventions import ACTION_DIM, CAMERAS
+from reconvla_ur5.files import atomic_folder
 from reconvla_ur5.policy.protocol import Observation, Policy
 from reconvla_ur5.reliability.cqr import CQR, features, variant_target
 from reconvla_ur5.reliability.metrics import wilson_interval
 from reconvla_ur5.reliability.split import split_by_episode
 
-from ._atomic import atomic_folder
 
 SPLIT_NAMES = ("train", "calibration", "test")
 DEFAULT_SPLIT = (0.6, 0.2, 0.2)

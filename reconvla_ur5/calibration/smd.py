@@ -36,10 +36,10 @@ from pathlib import Path
 import numpy as np
 
 from reconvla_ur5.conventions import state_from_tcp_pose
+from reconvla_ur5.files import atomic_folder
 from reconvla_ur5.reliability.smd import SMD, YoudenResult, smd_threshold_quantile, youden_threshold
 from reconvla_ur5.reliability.split import split_by_episode
 
-from ._atomic import atomic_folder
 
 REPORT_JSON = "report.json"
 REPORT_MD = "report.md"

@@ -20,17 +20,13 @@ successes (ties: the later one given) to ``DEST`` and adds its ``closed_loop`` s
 
 from __future__ import annotations
 
-import ctypes
 import json
-import os
 import shutil
-import signal
 import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+from reconvla_ur5.campaign.workers import init_worker_process
 
 RESULT_FILE = "closed_loop.json"
 STOP_CAUSES = (("contact force", "contact force"), ("joint position limit", "joint limit"),
@@ -80,14 +76,6 @@ def demo_seeds(checkpoint: Path) -> dict[str, set[int]]:
 
 
 _POLICIES: dict = {}
-
-
-def _init_worker() -> None:
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: die with the parent
-    import torch
-
-    torch.set_num_threads(1)  # tiny models on shared CPUs: threads contend
 
 
 def run_job(job: dict) -> dict:
@@ -180,7 +168,7 @@ def evaluate(checkpoints: list[Path], tasks: list[str], episodes: int, seed: int
     t0 = time.monotonic()
     try:
         if workers == 1:
-            _init_worker()
+            init_worker_process()
             for job in jobs:
                 rows.append(run_job(job))
                 if bar is not None:
@@ -190,7 +178,7 @@ def evaluate(checkpoints: list[Path], tasks: list[str], episodes: int, seed: int
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
             with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=_init_worker) as pool:
+                                     initializer=init_worker_process) as pool:
                 for fut in as_completed([pool.submit(run_job, job) for job in jobs]):
                     rows.append(fut.result())
                     if bar is not None:
@@ -214,17 +202,15 @@ def evaluate(checkpoints: list[Path], tasks: list[str], episodes: int, seed: int
 def keep_best(checkpoints: list[Path], results: dict[str, dict], dest: Path) -> Path:
     """Copy the checkpoint with the most successes (ties: the later one) to ``dest``; its
     closed-loop summary goes into ``dest/eval.json`` as ``closed_loop``."""
-    from reconvla_ur5.files import write_json_atomic
+    from reconvla_ur5.files import atomic_folder, write_json_atomic
 
     best = max(reversed(checkpoints), key=lambda c: results[Path(c).resolve().name]["all"]["successes"])
     src = Path(best).resolve()
     dest = Path(dest)
     if src != dest.resolve():
-        tmp = dest.with_name(dest.name + ".partial")
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("resume*", "step-*"))  # not the run's other states
-        shutil.rmtree(dest, ignore_errors=True)
-        os.replace(tmp, dest)
+        with atomic_folder(dest) as tmp:
+            shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("resume*", "step-*"),  # not the run's other states
+                            dirs_exist_ok=True)
     eval_path = dest / "eval.json"
     data = json.loads(eval_path.read_text()) if eval_path.is_file() else {}
     data["closed_loop"] = results[src.name]

@@ -32,9 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
-from reconvla_ur5.calibration._atomic import atomic_folder
 from reconvla_ur5.campaign.spec import TABLES
 from reconvla_ur5.campaign.store import CampaignStore
+from reconvla_ur5.files import atomic_folder
 from reconvla_ur5.reliability.metrics import (AGGREGATIONS, auroc_interval, episode_metrics, fisher_exact_p,
                                               wilson_interval)
 

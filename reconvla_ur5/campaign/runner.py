@@ -4,7 +4,7 @@
 
     reconvla-ur5 campaign --spec campaigns/action_selection.toml --out out/selection --workers 2
     reconvla-ur5 campaign --spec campaigns/action_selection.toml --out out/selection --resume
-    reconvla-ur5 campaign --spec campaigns/edge.toml --out out/edge-small --trials-per-cell 5
+    reconvla-ur5 campaign --spec campaigns/workspace_edge.toml --out out/edge-small --trials-per-cell 5
 
 Each trial is one episode through the control loop (``reconvla_ur5.control``) with the seed
 :func:`reconvla_ur5.campaign.spec.trial_seed` gives it, stored as an episode folder plus a
@@ -15,26 +15,21 @@ seed. ``--workers N`` runs trials in N processes (one torch thread each).
 
 from __future__ import annotations
 
-import ctypes
 import hashlib
 import json
 import os
-import signal
 import sys
 import time
 import uuid
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-
-from reconvla_ur5.campaign.spec import CampaignSpec, Cell, trial_seed  # noqa: E402
-from reconvla_ur5.campaign.store import CampaignStore, trial_name  # noqa: E402
-from reconvla_ur5.conventions import ACTION_DIM  # noqa: E402
-from reconvla_ur5.files import sha256_file  # noqa: E402
+from reconvla_ur5.campaign.spec import CampaignSpec, Cell, trial_seed
+from reconvla_ur5.campaign.store import CampaignStore, trial_name
+from reconvla_ur5.campaign.workers import init_worker_process
+from reconvla_ur5.conventions import ACTION_DIM
+from reconvla_ur5.files import sha256_file
 
 SCORES_JSON = "scores.json"
-
 
 
 # ----------------------------------------------------------------------- configuration
@@ -57,7 +52,6 @@ def cell_config(base, cell: Cell, k: int | None):
     rel = {key: v for key, v in (("mode", cell.mode), ("k", k), ("smd_gate", cell.smd_gate)) if v is not None}
     cfg = base.replace("reliability", **rel) if rel else base
     return cfg.replace("safety", mode=cell.safety) if cell.safety else cfg
-
 
 
 def _artifact_sha256(folder: Path | None, stem: str) -> str | None:
@@ -121,12 +115,9 @@ class _Worker:
     extra CQR scorers (loaded once)."""
 
     def __init__(self, spec_json: dict):
-        import torch
-
         from reconvla_ur5.control.build import load_policy
         from reconvla_ur5.reliability.cqr import CQR
 
-        torch.set_num_threads(1)  # tiny models on shared CPUs: threads contend (docs/conventions.md)
         self.spec_json = spec_json
         self.base = base_config(spec_json)
         self.policy = load_policy(self.base)
@@ -156,11 +147,9 @@ _WORKER: _Worker | None = None
 
 
 def _init_worker(spec_json: dict) -> None:
-    """Pool initialiser: die with the parent (a SIGKILLed campaign leaves no orphan writing),
-    then load the policy once."""
+    """Pool initialiser: the worker process set-up, then load the policy once."""
     global _WORKER
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    init_worker_process()
     _WORKER = _Worker(spec_json)
 
 
@@ -363,7 +352,9 @@ def run_campaign(spec: CampaignSpec, out: Path, *, resume: bool = False, workers
             global _WORKER
             same = _WORKER is not None and {k: _WORKER.spec_json[k] for k in ("config", "overrides", "scorers")} \
                 == {k: spec.to_json()[k] for k in ("config", "overrides", "scorers")}
-            _WORKER = _WORKER if same else _Worker(spec.to_json())
+            if not same:
+                init_worker_process(die_with_parent=False)  # this is the campaign's own process
+                _WORKER = _Worker(spec.to_json())
             for job in jobs:
                 row, staged = run_trial(job, operator_factory(job) if operator_factory else None)
                 store.commit(row["cell"], row["trial"], Path(staged), row)

@@ -42,6 +42,7 @@ from pathlib import Path
 from reconvla_ur5.files import read_toml
 from reconvla_ur5.reliability.metrics import AGGREGATIONS
 from reconvla_ur5.reliability.selection import MODES
+from reconvla_ur5.robot.safety import MODES as SAFETY_MODES
 
 EXPERIMENTS = ("selection", "uncertainty", "threshold", "shift", "edge")
 TABLES = ("success", "metrics", "threshold", "shift", "edge")
@@ -49,7 +50,7 @@ DEFAULT_TABLES = {"selection": ("success",), "uncertainty": ("success", "metrics
                   "threshold": ("success", "threshold"), "shift": ("success", "shift"),
                   "edge": ("success", "edge")}
 AXES = ("task", "condition", "mode", "smd_gate", "safety")
-SAFETY_MODES = ("enforce", "observe")
+
 _KEYS = {"name", "experiment", "description", "seed", "trials", "config", "k", "max_steps", "tables",
          "aggregation", "grid", "scorers", "overrides"}
 OVERRIDABLE = ("servo", "safety", "loop")  # reliability / robot / policy come from the grid and the config

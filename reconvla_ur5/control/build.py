@@ -84,8 +84,6 @@ def load_policy(cfg: LoopConfig):
     return Pi0Adapter.from_checkpoint(p.checkpoint)
 
 
-
-
 def open_ur5(cfg: LoopConfig):
     """A real controller and its OpenCV cameras: ``(backend, cameras)``; cameras started."""
     from reconvla_ur5.robot.ur_rtde_backend import URRTDEBackend
@@ -130,11 +128,17 @@ def check_parts(cfg: LoopConfig, policy, cqr, smd) -> None:
                          f"{STATE_DIM}-D [x, y, z, qx, qy, qz, qw, grip]")
 
 
+def judged_by_operator(cfg: LoopConfig) -> bool:
+    """Whether an episode's success is the operator's to judge (a real cell) rather than the
+    task's predicate on the twin's poses."""
+    return cfg.robot.kind != "twin"
+
+
 def open_cell(cfg: LoopConfig):
     """Where the configured robot's episodes run: the twin's scenes or a real arm."""
     from reconvla_ur5.control.episode import TwinCell, UR5Cell
 
-    return TwinCell(cfg) if cfg.robot.kind == "twin" else UR5Cell(cfg)
+    return UR5Cell(cfg) if judged_by_operator(cfg) else TwinCell(cfg)
 
 
 def make_loop(cfg: LoopConfig, arm: Arm, cameras: dict, policy, cqr, smd, threshold,

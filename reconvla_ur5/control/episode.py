@@ -39,7 +39,7 @@ def run_episode(cfg, arm, cameras: dict, parts, task, condition: str, seed: int,
     place = trial or TrialPlace(index=0, total=1, name=folder.name)
     operator.begin_trial(Trial(name=place.name, index=place.index, total=place.total, task=task.name,
                                condition=condition, mode=cfg.reliability.mode, k=cfg.reliability.k, seed=seed,
-                               folder=folder, next_setup=place.next_setup), arm=arm, scene=twin)
+                               folder=folder), arm=arm, scene=twin)
     for obs in observers:
         operator.subscribe(obs)
     for obs in decision_observers:

@@ -106,20 +106,18 @@ class Observers[T]:
 
 @dataclass(frozen=True)
 class TrialPlace:
-    """What the caller of an episode knows of its trial: ``index`` of ``total`` in the run,
-    its episode ``name`` and, when known, how to set up the next trial's scene."""
+    """What the caller of an episode knows of its trial: ``index`` of ``total`` in the run and
+    its episode ``name``."""
 
     index: int
     total: int
     name: str
-    next_setup: str | None = None
 
 
 @dataclass(frozen=True)
 class Trial:
     """The running trial's plain fields: its place in the run, the cell (task, condition,
-    selection mode, K), its seed and episode folder, and the next trial's set-up (``None``: the
-    panel derives it)."""
+    selection mode, K), its seed and episode folder."""
 
     name: str
     index: int
@@ -130,7 +128,6 @@ class Trial:
     k: int
     seed: int
     folder: Path
-    next_setup: str | None = None
 
 
 class SceneView(Protocol):
@@ -175,6 +172,7 @@ class OperatorChannel:
         self._answer: Answer | None = None
         self.status = LoopStatus.IDLE
         self.halt_reason: str | None = None
+        self.resume_needs_confirmation = False
         self.latest: StepRecord | None = None
         self._steps: Observers[StepRecord] = Observers()
         self._decisions: Observers[DecisionView] = Observers()
@@ -274,13 +272,15 @@ class OperatorChannel:
             self._cond.notify_all()
 
     def wait_for_decision(self, reason: str, timeout_s: float | None, keepalive: Callable[[], None] | None = None,
-                          keepalive_period_s: float = 0.1) -> Answer:
+                          keepalive_period_s: float = 0.1, confirm_resume: bool = True) -> Answer:
         """Block until the operator resumes or aborts; ``timeout_s`` None/0 waits forever.
         ``keepalive()`` is called every ``keepalive_period_s`` meanwhile (the controller's
-        watchdog must not mistake an operator's pause for a dead loop)."""
+        watchdog must not mistake an operator's pause for a dead loop). ``confirm_resume``: a
+        resume must be confirmed (after a halt; an operator's own pause needs none)."""
         deadline = None if not timeout_s else time.monotonic() + timeout_s
         with self._cond:
             self.status, self.halt_reason, self._answer = LoopStatus.HALTED, reason, None
+            self.resume_needs_confirmation = bool(confirm_resume)
             while self._answer is None:
                 if self.closed:
                     self._answer = Answer.ABORT

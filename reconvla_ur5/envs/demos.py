@@ -7,7 +7,7 @@
 Episode ``i`` of every task runs with seed ``S + i`` (the task's layout and the condition's
 draw come from that seed, ``tasks.sample_layout`` / ``conditions.draw_condition``), so a set
 is reproducible from its command line. Each decision records both camera frames, the 8-D
-state and the 7-D action the expert sent (``episode.TaskEnv``: the control loop's path);
+state and the 7-D action the expert sent (``task_env.TaskEnv``: the control loop's path);
 frames are 128x128 RGB at fps = 10.
 
 Noise injection (DART, Laskey et al. 2017), off unless asked for: with ``--noise-pos-m`` /
@@ -40,20 +40,17 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the first mujoco import
+import numpy as np
+from scipy.spatial.transform import Rotation
 
-import numpy as np  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
-
-from reconvla_ur5.files import write_json_atomic  # noqa: E402
-from reconvla_ur5.policy.dataset import demo_features, scheduling_kept  # noqa: E402
-from reconvla_ur5.robot.arm import RobotFault  # noqa: E402
-from reconvla_ur5.conventions import action_from_target  # noqa: E402
-from reconvla_ur5.conventions import CAMERAS  # noqa: E402
-from reconvla_ur5.envs.task_env import TaskEnv  # noqa: E402
-from reconvla_ur5.envs.expert import ScriptedExpert  # noqa: E402
-from reconvla_ur5.twin.constants import HOME_Q_RAD  # noqa: E402
-from reconvla_ur5.envs.tasks import Task, rng_for  # noqa: E402
+from reconvla_ur5.conventions import CAMERAS, action_from_target
+from reconvla_ur5.envs.expert import ScriptedExpert
+from reconvla_ur5.envs.task_env import TaskEnv
+from reconvla_ur5.envs.tasks import Task, rng_for
+from reconvla_ur5.files import write_json_atomic
+from reconvla_ur5.policy.dataset import demo_features, scheduling_kept
+from reconvla_ur5.robot.arm import RobotFault
+from reconvla_ur5.twin.constants import HOME_Q_RAD
 
 FPS = 10
 ROBOT_TYPE = "ur5"
@@ -196,6 +193,8 @@ def record(config, tasks: list[Task], condition: str, episodes: int, seed: int, 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     out = out.resolve()
+    # A fixed ``.partial`` name rather than files.atomic_folder: LeRobotDataset.create wants a
+    # root that does not exist yet, and the progress summary is read there while recording.
     partial = out.with_name(out.name + ".partial")
     if partial.exists():
         shutil.rmtree(partial)   # a previous run of this command that did not finish

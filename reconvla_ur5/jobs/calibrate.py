@@ -17,13 +17,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from reconvla_ur5.reliability.cqr import VARIANTS
-from reconvla_ur5.reliability.smd import DEFAULT_YOUDEN_TAUS
-
 from reconvla_ur5.calibration import cqr as cqr_cal
 from reconvla_ur5.calibration import smd as smd_cal
 from reconvla_ur5.files import sha256_file
 from reconvla_ur5.policy.checkpoint import load_checkpoint
+from reconvla_ur5.reliability.cqr import VARIANTS
+from reconvla_ur5.reliability.smd import DEFAULT_YOUDEN_TAUS
 
 DEFAULT_POLICY = Path("checkpoints/sim")
 DEFAULT_CQR_OUT = Path("calibration/sim/cqr")
@@ -184,9 +183,8 @@ def _collect_open_loop(args, policy):
 
 
 def _collect_closed_loop(args, policy):
-    from reconvla_ur5.envs.tasks import demonstrated_task_names
-
     from reconvla_ur5.calibration.closed_loop import collect_closed_loop
+    from reconvla_ur5.envs.tasks import demonstrated_task_names
 
     tasks = demonstrated_task_names() if args.tasks == "all" else \
         [t.strip() for t in args.tasks.split(",") if t.strip()]

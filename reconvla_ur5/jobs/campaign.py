@@ -3,20 +3,17 @@
 
 ::
 
-    reconvla-ur5 campaign --spec campaigns/selection.toml --out out/selection --workers 2
+    reconvla-ur5 campaign --spec campaigns/action_selection.toml --out out/selection --workers 2
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 from reconvla_ur5.campaign.runner import describe, run_campaign
-from reconvla_ur5.campaign.spec import load_spec  # noqa: E402
+from reconvla_ur5.campaign.spec import load_spec
 
 
 def main(argv: list[str]) -> int:
@@ -27,7 +24,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--workers", type=int, default=1, help="trials in parallel (processes)")
     parser.add_argument("--trials-per-cell", type=int, help="override the spec's trials (a reduced campaign)")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
-    from reconvla_ur5.panel.serve import (
+    from reconvla_ur5.jobs.with_panel import (
         add_panel_arguments,
         check_panel_arguments,
         serve_campaign,

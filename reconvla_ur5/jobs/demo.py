@@ -21,6 +21,7 @@ DEFAULT_SEED = 1200
 
 
 def main(argv: list[str]) -> int:
+    from reconvla_ur5.control.build import judged_by_operator
     from reconvla_ur5.control.config import DEFAULT_CONFIG, load_config
 
     parser = argparse.ArgumentParser(prog="reconvla-ur5 demo", description=__doc__.split("\n\n")[0])
@@ -35,7 +36,7 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     try:
         cfg = load_config(args.config).replace("reliability", mode="cqr")
-        if cfg.robot.kind != "twin":
+        if judged_by_operator(cfg):
             raise ValueError(f"{cfg.source}: [robot] kind: the demo runs on the twin; use `reconvla-ur5 run` "
                              f"for a UR5")
         summary = run_episodes(cfg, task_name=args.task, condition="standard", episodes=1, seed=args.seed,

@@ -5,12 +5,9 @@ scenes; keep the best (:mod:`reconvla_ur5.campaign.policy_eval`).
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 from reconvla_ur5.campaign.policy_eval import describe, evaluate, keep_best
 
 

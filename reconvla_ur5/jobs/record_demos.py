@@ -9,15 +9,13 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the first mujoco import
-from reconvla_ur5.control.config import load_config  # noqa: E402
-from reconvla_ur5.envs.conditions import condition_names, load_condition  # noqa: E402
-from reconvla_ur5.envs.demos import ExecutionNoise, record  # noqa: E402
-from reconvla_ur5.envs.tasks import Task, demonstrated_task_names, load_task, task_names  # noqa: E402
+from reconvla_ur5.control.config import load_config
+from reconvla_ur5.envs.conditions import condition_names, load_condition
+from reconvla_ur5.envs.demos import ExecutionNoise, record
+from reconvla_ur5.envs.tasks import Task, demonstrated_task_names, load_task, task_names
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
@@ -42,10 +40,12 @@ def _parse(argv: list[str]) -> argparse.Namespace:
                    help="share of episodes whose first grasp is made to slip, so the re-grasp is recorded")
     return p.parse_args(argv)
 
+
 def noise_of(args: argparse.Namespace) -> ExecutionNoise:
     return ExecutionNoise(pos_std_m=args.noise_pos_m, yaw_std_rad=args.noise_yaw_rad,
                           correlation=args.noise_correlation, start_jitter_rad=args.start_jitter_rad,
                           slip_fraction=args.slip_fraction)
+
 
 def _check_args(args: argparse.Namespace) -> list[Task]:
     if args.task == "all":
@@ -77,6 +77,7 @@ def _check_args(args: argparse.Namespace) -> list[Task]:
             raise ValueError(f"--out: {out} exists and is not an output of record-demos (no summary.json); "
                              "refusing to replace it")
     return tasks
+
 
 def main(argv: list[str]) -> int:
     args = _parse(argv)

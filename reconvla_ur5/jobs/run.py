@@ -18,34 +18,32 @@ and the task's success predicate ends it early; on a UR5 the scene is the real o
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-
-from reconvla_ur5.control.episode import describe, run_episodes  # noqa: E402
+from reconvla_ur5.control.episode import describe, run_episodes
 
 
-def add_arguments(parser: argparse.ArgumentParser, *, defaults_out: str) -> None:
-    from reconvla_ur5.control.config import DEFAULT_CONFIG
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from reconvla_ur5.control.config import DEFAULT_CONFIG, ON_HALT, ROBOT_KINDS
+    from reconvla_ur5.reliability.selection import MODES
+    from reconvla_ur5.robot.safety import MODES as SAFETY_MODES
 
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="loop configuration (TOML)")
     parser.add_argument("--task", default="wipes_near_red_cup", help="task name (tasks/*.toml)")
     parser.add_argument("--condition", default="standard", help="shift condition (tasks/conditions.toml)")
-    parser.add_argument("--mode", choices=("default", "random", "mean", "cqr"), help="selection mode")
+    parser.add_argument("--mode", choices=MODES, help="selection mode")
     parser.add_argument("--k", type=int, help="candidates per decision")
     parser.add_argument("--episodes", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1 per episode)")
-    parser.add_argument("--robot", choices=("twin", "ur5"), help="backend")
+    parser.add_argument("--robot", choices=ROBOT_KINDS, help="backend")
     parser.add_argument("--host", help="UR controller address (--robot ur5)")
-    parser.add_argument("--safety", choices=("enforce", "observe"), help="safety layer mode")
+    parser.add_argument("--safety", choices=SAFETY_MODES, help="safety layer mode")
     parser.add_argument("--no-smd-gate", action="store_true", help="record SMD but never halt on it")
-    parser.add_argument("--on-halt", choices=("abort", "wait"),
+    parser.add_argument("--on-halt", choices=ON_HALT,
                         help="after an SMD halt: end the episode, or wait for the operator (type r / a + Enter)")
     parser.add_argument("--max-steps", type=int, help="actions per episode (default: the task's max_steps)")
-    parser.add_argument("--out", type=Path, default=Path(defaults_out), help="output folder")
+    parser.add_argument("--out", type=Path, default=Path("out/run"), help="output folder")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
 
 
@@ -118,14 +116,14 @@ def report(summary: dict, out: Path) -> None:
 
 
 def main(argv: list[str]) -> int:
-    from reconvla_ur5.panel.serve import (
+    from reconvla_ur5.jobs.with_panel import (
         add_panel_arguments,
         check_panel_arguments,
         serve_run,
     )
 
     parser = argparse.ArgumentParser(prog="reconvla-ur5 run", description=__doc__.split("\n\n")[0])
-    add_arguments(parser, defaults_out="out/run")
+    add_arguments(parser)
     add_panel_arguments(parser)
     args = parser.parse_args(argv)
     if args.episodes < 1:

@@ -14,7 +14,8 @@ import signal
 import sys
 import threading
 
-from reconvla_ur5.twin.server.__init__ import READY_LINE
+from reconvla_ur5.robot import ur5
+from reconvla_ur5.twin.server import READY_LINE
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,10 +25,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "on one loopback address.")
     parser.add_argument("--host", default="127.0.0.1",
                         help="loopback address to listen on, 127.x.x.x (default 127.0.0.1); one twin per address")
-    parser.add_argument("--series", choices=("e", "cb"), default="e",
+    parser.add_argument("--series", choices=tuple(ur5.CONTROL_RATE_HZ), default="e",
                         help="controller generation to emulate: e (PolyScope 5.11, 500 Hz) or cb (3.15, 125 Hz)")
-    parser.add_argument("--unlock-delay-s", type=float, default=5.0,
-                        help="seconds after a protective stop before the dashboard may unlock it (real: 5)")
+    parser.add_argument("--unlock-delay-s", type=float, default=ur5.UNLOCK_DELAY_S,
+                        help="seconds after a protective stop before the dashboard may unlock it "
+                             f"(real: {ur5.UNLOCK_DELAY_S:g})")
     parser.add_argument("--local-control", action="store_true",
                         help="answer 'is in remote control' with false (ur_rtde then refuses hosts other "
                              "than 127.0.0.1, as with a real robot in local mode)")
@@ -37,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
     return parser
 
+
 def main(argv: list[str]) -> int:
     """Entry point of ``reconvla-ur5 twin-server``: serve until SIGINT / SIGTERM."""
     args = build_parser().parse_args(argv)
@@ -44,7 +47,6 @@ def main(argv: list[str]) -> int:
     if not (args.unlock_delay_s >= 0 and args.unlock_delay_s < 3600):
         print(f"twin-server: --unlock-delay-s must be in [0, 3600) s, got {args.unlock_delay_s}", file=sys.stderr)
         return 2
-    from reconvla_ur5.robot import ur5
     from reconvla_ur5.twin.server.net import loopback_host
     from reconvla_ur5.twin.server.server import TwinServer
     from reconvla_ur5.twin.twin import Twin

@@ -28,6 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from reconvla_ur5.conventions import CAMERAS
+from reconvla_ur5.control.operator import LoopStatus
 from reconvla_ur5.panel import protocol as p
 from reconvla_ur5.panel.feed import candidate_paths, series
 from reconvla_ur5.access import token_matches
@@ -35,12 +36,6 @@ from reconvla_ur5.robot import interface as ur
 
 log = logging.getLogger(__name__)
 
-ROBOT_MODES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
-               4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING", 8: "UPDATING_FIRMWARE"}
-SAFETY_MODES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
-                6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT",
-                10: "VALIDATE_JOINT_ID", 11: "UNDEFINED", 12: "AUTOMATIC_MODE_SAFEGUARD_STOP",
-                13: "SYSTEM_THREE_POSITION_ENABLING_STOP"}
 # Plots (the bulk of what goes to browsers besides frames) at most every 0.5 s: a software-
 # rendered browser on the robot's machine keeps up, and nothing an operator reads is lost.
 HEAVY_PERIOD_S = 0.5
@@ -201,7 +196,7 @@ class Page:
             self._report(p.REFUSED, {"action": action, "why": why}, client.client_id)
             client.add_notification(f"Refused: {action}", why, color="red", auto_close_seconds=8.0)
             return
-        if action == p.RESUME and self._snap.loop == "halted" and self._snap.halt_reason != f"operator {p.PAUSE}":
+        if action == p.RESUME and self._snap.loop == LoopStatus.HALTED and self._snap.resume_needs_confirmation:
             self._confirm_resume(client)
             return
         payload = {}
@@ -313,7 +308,7 @@ class Page:
              "zone": latest.zone if latest is not None else None, **snap.robot})
         self._progress.content = progress_markup(snap.trial)
         label_text = (f"Label for **{snap.trial['name']}**" + (" — *waiting for your label*"
-                                                               if snap.loop == "labelling" else "")
+                                                               if snap.loop == LoopStatus.LABELLING else "")
                       if snap.trial else "No trial yet.")
         for client_id, controls in list(self._clients.items()):
             try:
@@ -393,18 +388,19 @@ def status_markup(st: dict) -> str:
                 f'background:{colour};color:white;font-size:0.85em"><b>{label}</b> {value}</span>')
 
     zone = st.get("zone")
-    loop = st.get("loop", "idle")
-    loop_colour = {"running": "#2f9e44", "halted": "#e03131", "labelling": "#f08c00"}.get(loop, "#495057")
+    loop = st.get("loop", LoopStatus.IDLE)
+    loop_colour = {LoopStatus.RUNNING: "#2f9e44", LoopStatus.HALTED: "#e03131",
+                   LoopStatus.LABELLING: "#f08c00"}.get(loop, "#495057")
     rm, sm = st.get("robot_mode"), st.get("safety_mode")
     prot = st.get("protective")
     parts = [badge("zone", zone or "—", ZONE_COLOURS.get(zone, "#495057")), badge("loop", loop, loop_colour),
-             badge("robot", f"{ROBOT_MODES.get(rm, rm)}" if rm is not None else "—"),
-             badge("safety", f"{SAFETY_MODES.get(sm, sm)}" if sm is not None else "—",
+             badge("robot", f"{ur.ROBOT_MODE_NAMES.get(rm, rm)}" if rm is not None else "—"),
+             badge("safety", f"{ur.SAFETY_MODE_NAMES.get(sm, sm)}" if sm is not None else "—",
                    "#2f9e44" if sm == ur.SAFETY_MODE_NORMAL else ("#495057" if sm is None else "#e03131")),
              badge("protective stop", "—" if prot is None else ("YES" if prot else "no"),
                    "#e03131" if prot else "#495057")]
     lines = ["".join(parts)]
-    if loop == "halted" and st.get("halt_reason"):
+    if loop == LoopStatus.HALTED and st.get("halt_reason"):
         lines.append(f'<div style="color:#e03131;font-weight:bold">Halted: {st["halt_reason"]}</div>')
     if st.get("error"):
         lines.append(f'<div style="color:#e03131">Run failed: {st["error"]}</div>')

@@ -11,8 +11,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-# Operator actions (page → robot), each checked again on the robot side before it acts.
-START, HALT, PAUSE, RESUME, ABORT, UNLOCK, LABEL = "start", "halt", "pause", "resume", "abort", "unlock", "label"
+from reconvla_ur5.control.operator import Answer, LoopStatus, Request
+
+# Operator actions (page → robot), each checked again on the robot side before it acts: the
+# loop's own requests and answer, and the panel's start, unlock and label.
+HALT, PAUSE, ABORT, RESUME = Request.HALT, Request.PAUSE, Request.ABORT, Answer.RESUME
+START, UNLOCK, LABEL = "start", "unlock", "label"
 ACTIONS = (START, HALT, PAUSE, RESUME, ABORT, UNLOCK, LABEL)
 # What the page reports about itself (page → robot).
 READY, FAILED, CLIENTS, REFUSED = "_ready", "_failed", "_clients", "_refused"
@@ -81,8 +85,9 @@ class Snapshot:
     records: list = field(default_factory=list)
     cleared: bool = False
     decision: object | None = None
-    loop: str = "idle"
+    loop: str = LoopStatus.IDLE
     halt_reason: str | None = None
+    resume_needs_confirmation: bool = False
     run_error: str | None = None
     robot: dict = field(default_factory=dict)
     unlock: tuple[bool, str] = (False, "")

@@ -28,17 +28,16 @@ import time
 from collections import deque
 from typing import Callable
 
-from reconvla_ur5.control.operator import OperatorChannel, Request, SceneView, Trial, TrialView
+from reconvla_ur5.control.operator import LoopStatus, OperatorChannel, Request, SceneView, Trial, TrialView
 from reconvla_ur5.panel import protocol as p
 from reconvla_ur5.panel.feed import PanelFeed
 from reconvla_ur5.panel.page import HEAVY_PERIOD_S, run_page
 from reconvla_ur5.panel.protocol import Choices, RunSettings
+from reconvla_ur5.robot.ur5 import UNLOCK_DELAY_S
 from reconvla_ur5.access import require_token_for
 
 log = logging.getLogger(__name__)
 
-# UR's rule: a protective stop may be unlocked from the dashboard 5 s after it occurred.
-UNLOCK_DELAY_S = 5.0
 PAGE_START_TIMEOUT_S = 120.0  # a fresh interpreter importing viser on a loaded 2-core machine
 
 
@@ -197,7 +196,7 @@ class Panel:
         """Carry out one operator action; returns the notification, raises to refuse."""
         ch, what = self.channel, cmd.action
         if what in (p.HALT, p.PAUSE):
-            if ch.status != "running":
+            if ch.status != LoopStatus.RUNNING:
                 raise RuntimeError(f"nothing to {what}: the loop is {ch.status}")
             ch.request(Request(what))
             return what.capitalize(), "sent; the loop stops before its next motion command"
@@ -205,9 +204,9 @@ class Panel:
             ch.abort_run()
             return "Abort", "the episode ends and no further episodes start"
         if what == p.RESUME:
-            if ch.status != "halted":
+            if ch.status != LoopStatus.HALTED:
                 raise RuntimeError(f"nothing to resume: the loop is {ch.status}")
-            if ch.halt_reason != f"operator {p.PAUSE}" and not cmd.payload.get("confirmed"):
+            if ch.resume_needs_confirmation and not cmd.payload.get("confirmed"):
                 raise RuntimeError(f"resuming after '{ch.halt_reason}' needs the confirmation")
             ch.resume()
             return "Resumed", f"after {ch.halt_reason}"
@@ -246,7 +245,7 @@ class Panel:
     def _unlock_allowed(self, protective: bool) -> tuple[bool, str]:
         if not protective:
             return False, "the robot is not protective-stopped"
-        if self.channel.status in ("running", "halted"):
+        if self.channel.status in (LoopStatus.RUNNING, LoopStatus.HALTED):
             return False, "the loop is still running"
         waited = time.monotonic() - (self._protective_since or time.monotonic())
         if waited < UNLOCK_DELAY_S:
@@ -270,7 +269,8 @@ class Panel:
     def _snapshot(self) -> p.Snapshot:
         ch, view = self.channel, self.channel.trial_view  # one read: this trial's arm and scene
         records, self._sent["version"] = self.feed.since(self._sent["version"])
-        snap = p.Snapshot(records=records, loop=str(ch.status), halt_reason=ch.halt_reason, run_error=self.run_error)
+        snap = p.Snapshot(records=records, loop=str(ch.status), halt_reason=ch.halt_reason,
+                            resume_needs_confirmation=ch.resume_needs_confirmation, run_error=self.run_error)
         snap.cleared, self._cleared = self._cleared, False
         now = time.monotonic()
         if (self.feed.decision_version != self._sent["decision"]
@@ -313,11 +313,11 @@ class Panel:
 
     @staticmethod
     def _next_setup(trial: Trial, on_twin: bool) -> str | None:
-        nxt = trial.next_setup
-        if nxt is None and trial.index + 1 < trial.total:
-            nxt = ("the twin lays out the next scene itself" if on_twin
-                   else setup_instruction(trial.task, trial.seed + 1))
-        return nxt
+        """How the next trial's scene is set up: by the twin itself, or by the operator on a
+        real cell from the task's seeded layout; ``None`` after the last trial."""
+        if trial.index + 1 >= trial.total:
+            return None
+        return "the twin lays out the next scene itself" if on_twin else setup_instruction(trial.task, trial.seed + 1)
 
 
 def setup_instruction(task_name: str, seed: int) -> str:

@@ -40,13 +40,12 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from reconvla_ur5.conventions import ACTION_DIM, CAMERAS, STATE_DIM
+from reconvla_ur5.conventions import ACTION_DIM, CAMERAS, GRIP_INDEX, STATE_DIM
 from reconvla_ur5.policy.protocol import Candidates, Observation
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 CHECKPOINT_FORMAT = "reconvla-compact-flow/1"
-GRIP_INDEX = 6
 
 
 @dataclass(frozen=True)

@@ -28,10 +28,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from reconvla_ur5.conventions import STATE_DIM
+from reconvla_ur5.conventions import GRIP_INDEX, STATE_DIM
 from reconvla_ur5.policy.pi0_arch import build_pi0_policy, read_architecture
 from reconvla_ur5.policy.pi0_io import (
-    GRIP_ACTION_INDEX,
     IO_FILENAME,
     OUR_IMAGE_KEYS,
     TOKENIZER_DIRNAME,
@@ -179,7 +178,7 @@ class Pi0Adapter:
         """
         raw = self._post(chunk[:, :, : self._action_dim].float()).float().cpu()
         ours = raw[..., list(self.io_map.action_index)] * self._scale + self._offset
-        ours[..., GRIP_ACTION_INDEX] = ours[..., GRIP_ACTION_INDEX].clamp(0.0, 1.0)
+        ours[..., GRIP_INDEX] = ours[..., GRIP_INDEX].clamp(0.0, 1.0)
         return ours.numpy()
 
     def _checkpoint_state(self, state) -> torch.Tensor:

@@ -22,13 +22,12 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from reconvla_ur5.conventions import ACTION_DIM, STATE_DIM
+from reconvla_ur5.conventions import ACTION_DIM, CAMERAS, STATE_DIM
 
 IO_FILENAME = "reconvla_io.json"
 TOKENIZER_DIRNAME = "tokenizer"  # the checkpoint folder's local tokenizer
-GRIP_ACTION_INDEX = 6
 # Our LeRobotDataset image features: a checkpoint trained on them needs no reconvla_io.json.
-OUR_IMAGE_KEYS = {"scene": "observation.images.scene", "wrist": "observation.images.wrist"}
+OUR_IMAGE_KEYS = {camera: f"observation.images.{camera}" for camera in CAMERAS}
 
 
 @dataclass(frozen=True)

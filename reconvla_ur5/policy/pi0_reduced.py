@@ -11,21 +11,17 @@
 
 The tokenizer maps every UTF-8 byte to one token (plus <pad>, <eos>, <bos>, <unk>), built with
 the ``tokenizers`` package, so nothing is downloaded. It stands in for PaliGemma's tokenizer.
-
-    python -m reconvla_ur5.policy.pi0_reduced OUT_FOLDER   # writes a reduced checkpoint
 """
 
 from __future__ import annotations
 
-import shutil
-import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from reconvla_ur5.conventions import ACTION_DIM, STATE_DIM
+from reconvla_ur5.files import atomic_folder
 from reconvla_ur5.policy.pi0_arch import (
     ARCH_FILENAME,
     GemmaSize,
@@ -145,9 +141,7 @@ def save_pi0_checkpoint(bundle: Pi0Bundle, folder: Path) -> Path:
     folder = Path(folder)
     if folder.exists():
         raise FileExistsError(f"{folder}: already exists; choose a new checkpoint folder")
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-    try:
+    with atomic_folder(folder) as tmp:
         bundle.policy.save_pretrained(tmp)
         bundle.preprocessor.save_pretrained(tmp)
         bundle.postprocessor.save_pretrained(tmp)
@@ -155,27 +149,4 @@ def save_pi0_checkpoint(bundle: Pi0Bundle, folder: Path) -> Path:
         if bundle.arch is not None:
             (tmp / ARCH_FILENAME).write_text(bundle.arch.to_json())
         (tmp / IO_FILENAME).write_text(bundle.io_map.to_json())
-        tmp.chmod(0o755)  # mkdtemp makes it owner-only
-        tmp.rename(folder)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return folder
-
-
-def main(argv: list[str]) -> int:
-    if len(argv) != 1:
-        print("usage: python -m reconvla_ur5.policy.pi0_reduced OUT_FOLDER", file=sys.stderr)
-        return 2
-    torch.set_num_threads(1)
-    try:
-        path = save_pi0_checkpoint(build_reduced_pi0(), Path(argv[0]))
-    except FileExistsError as err:
-        print(f"pi0_reduced: {err}", file=sys.stderr)
-        return 1
-    print(f"wrote reduced π0 checkpoint to {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))

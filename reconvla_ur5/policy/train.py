@@ -1,4 +1,4 @@
-"""``reconvla-ur5 train-policy``: train the compact flow-matching sim policy on demonstrations.
+"""Training the compact flow-matching sim policy on demonstrations (``reconvla-ur5 train-policy``).
 
 Reads a LeRobotDataset v3 folder into memory (``policy.dataset``), holds out a fraction of
 the episodes (by episode), trains with π0's flow-matching loss on one CPU thread, and
@@ -9,22 +9,20 @@ held-out loss) and ``eval.json`` (the spread of K candidates' errors on held-out
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
-import shlex
 import shutil
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from reconvla_ur5.files import write_json_atomic
+from reconvla_ur5.files import atomic_folder, write_json_atomic
 from reconvla_ur5.policy.compact import (
     CompactFlowConfig,
     CompactFlowPolicy,
@@ -50,8 +48,37 @@ RUN_KEYS = ("dataset", "seed", "steps", "batch_size", "flow_samples", "lr", "war
 RESUME_DIR = "resume"
 
 
-def run_signature(args: argparse.Namespace) -> dict:
-    return {k: ([str(p) for p in v] if k == "dataset" else v) for k, v in vars(args).items() if k in RUN_KEYS}
+@dataclass(frozen=True)
+class TrainSettings:
+    """One training run (``reconvla-ur5 train-policy`` builds it from its flags; the defaults
+    are the flags'). ``command`` is recorded in the checkpoint as the run's provenance."""
+
+    dataset: tuple[Path, ...]
+    out: Path
+    command: str = ""
+    ema: float = 0.999
+    checkpoint_every: int = 0
+    resume: bool = False
+    seed: int = 0
+    steps: int = 3000
+    batch_size: int = 64
+    flow_samples: int = 2
+    lr: float = 5e-4
+    warmup_steps: int = 200
+    holdout: float = 0.1
+    val_every: int = 250
+    eval_frames: int = 300
+    eval_k: int = 10
+    threads: int = 1
+    shift_px: int | None = None
+    image_size: int = CompactFlowConfig.image_size
+    width: int = CompactFlowConfig.width
+    expert_layers: int = CompactFlowConfig.expert_layers
+    chunk_size: int = CompactFlowConfig.chunk_size
+
+
+def run_signature(settings: TrainSettings) -> dict:
+    return {k: ([str(p) for p in settings.dataset] if k == "dataset" else getattr(settings, k)) for k in RUN_KEYS}
 
 
 class EMA:
@@ -79,9 +106,6 @@ def save_resume(folder: Path, step: int, model, ema: EMA | None, opt, gen: torch
     generators, the logs; safetensors + JSON (no pickle), written to a temp folder and renamed."""
     from safetensors.torch import save_file
 
-    tmp = folder.with_name(folder.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
     tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
     if ema is not None:
         tensors.update({f"ema.{k}": v.contiguous() for k, v in ema.shadow.items()})
@@ -91,11 +115,10 @@ def save_resume(folder: Path, step: int, model, ema: EMA | None, opt, gen: torch
         for key, value in opt.state.get(p, {}).items():
             tensors[f"opt.{name}.{key}"] = torch.as_tensor(value).detach().contiguous()
     tensors["generator"] = gen.get_state()
-    save_file(tensors, str(tmp / "state.safetensors"))
-    (tmp / "state.json").write_text(json.dumps({"step": step, "rng": rng.bit_generator.state, "losses": losses,
-                                                "val": val, "train_s": train_s, "run": signature}) + "\n")
-    shutil.rmtree(folder, ignore_errors=True)
-    os.replace(tmp, folder)
+    with atomic_folder(folder) as tmp:
+        save_file(tensors, str(tmp / "state.safetensors"))
+        (tmp / "state.json").write_text(json.dumps({"step": step, "rng": rng.bit_generator.state, "losses": losses,
+                                                    "val": val, "train_s": train_s, "run": signature}) + "\n")
 
 
 def load_resume(folder: Path, model, ema: EMA | None, opt, gen: torch.Generator, rng: np.random.Generator,
@@ -234,7 +257,7 @@ def plot_loss(path: Path, losses: list[float], val: list[tuple[int, float]]) -> 
     os.replace(tmp, path)
 
 
-def train(args: argparse.Namespace) -> dict:
+def train(args: TrainSettings) -> dict:
     """Train, evaluate and write the checkpoint folder; returns the run's summary."""
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -295,7 +318,7 @@ def train(args: argparse.Namespace) -> dict:
 
     def run_summary(step: int, losses: list[float], val: list, train_s: float) -> dict:
         return {
-            "command": "reconvla-ur5 train-policy " + shlex.join(args.argv),
+            "command": args.command,
             "seed": args.seed, "steps": step, "steps_planned": args.steps, "batch_size": args.batch_size,
             "flow_samples": args.flow_samples, "lr": args.lr, "shift_px": shift_px, "ema": args.ema,
             "threads": args.threads, "dataset": [str(d) for d in args.dataset], "demo_seeds": seeds,

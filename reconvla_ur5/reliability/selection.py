@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from reconvla_ur5.conventions import ACTION_DIM
+
 MODES = ("default", "random", "mean", "cqr")
 
 
@@ -29,8 +31,8 @@ def select(actions, scores, mode: str, rng: np.random.Generator | None = None
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}; got {mode!r}")
     a = np.asarray(actions, dtype=np.float64)
-    if a.ndim != 3 or a.shape[0] < 1 or a.shape[1] < 1 or a.shape[2] != 7:
-        raise ValueError(f"actions must have shape (K, H, 7) with K, H >= 1; got {a.shape}")
+    if a.ndim != 3 or a.shape[0] < 1 or a.shape[1] < 1 or a.shape[2] != ACTION_DIM:
+        raise ValueError(f"actions must have shape (K, H, {ACTION_DIM}) with K, H >= 1; got {a.shape}")
     valid = np.isfinite(a).all(axis=(1, 2))
     k = a.shape[0]
     if mode == "cqr":

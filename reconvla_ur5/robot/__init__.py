@@ -1,1 +1,1 @@
-"""The arm: the interface the loop calls, the ur_rtde backend, gripper, kinematics, safety, state."""
+"""The arm: ``Arm``, the backend contract, the ur_rtde backend, gripper, kinematics, safety, UR5 facts."""

@@ -23,10 +23,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from reconvla_ur5.conventions import ACTION_DIM, target_from_action
+from reconvla_ur5.robot import ur5
 from reconvla_ur5.robot.interface import Backend
 from reconvla_ur5.robot.robotiq import GripperError
 from reconvla_ur5.robot.safety import SafetyLayer, SafetyVerdict, UnsafeCommand, check_sendable
-from reconvla_ur5.conventions import target_from_action
 
 GRIP_COUNTS = 255  # Robotiq positions 0..255 (0 open); grip in [0, 1] maps to round(255·grip)
 
@@ -52,7 +53,7 @@ class ServoConfig:
     grip command (in [0, 1]) below which the gripper is not re-commanded.
     """
 
-    rate_hz: float = 125.0
+    rate_hz: float = ur5.CONTROL_RATE_HZ["cb"]
     lookahead_s: float = 0.1
     gain: float = 300.0
     speed: float = 0.5
@@ -284,8 +285,8 @@ class Arm:
         """Take a 7-D action at ``state``: safety verdict, gripper, then ``ticks`` servo periods
         toward the (possibly clamped) target. A refused target holds instead."""
         a = np.asarray(action, dtype=float).reshape(-1)
-        if a.shape != (7,) or not np.all(np.isfinite(a)):
-            raise UnsafeCommand(f"action: expected 7 finite numbers, got {a.tolist()}")
+        if a.shape != (ACTION_DIM,) or not np.all(np.isfinite(a)):
+            raise UnsafeCommand(f"action: expected {ACTION_DIM} finite numbers, got {a.tolist()}")
         t0 = time.perf_counter()
         target, grip = target_from_action(state.tcp_pose_base, a)
         verdict = self.safety.assess(state.q, state.tcp_pose_base, target)

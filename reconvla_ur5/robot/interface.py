@@ -89,10 +89,24 @@ class Backend(Protocol):
     gripper: Gripper
 
 
-# ur_rtde's numeric codes, used by both backends (UR's RTDE guide).
+# ur_rtde's servoL / servoJ argument ranges (rtde_control_interface.h).
+SERVO_LOOKAHEAD_RANGE = (0.03, 0.2)  # lookahead_time, s
+SERVO_GAIN_RANGE = (100.0, 2000.0)
+
+# ur_rtde's numeric codes, used by both backends and the twin (UR's RTDE guide).
+ROBOT_MODE_POWER_OFF = 3
+ROBOT_MODE_IDLE = 5
 ROBOT_MODE_RUNNING = 7
 SAFETY_MODE_NORMAL = 1
 SAFETY_MODE_PROTECTIVE_STOP = 3
 SAFETY_MODE_ROBOT_EMERGENCY_STOP = 7
 RUNTIME_STATE_STOPPED = 1
 RUNTIME_STATE_PLAYING = 2
+# The codes' names, as the dashboard's robotmode / safetymode replies spell them.
+ROBOT_MODE_NAMES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING",
+                    3: "POWER_OFF", 4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING",
+                    8: "UPDATING_FIRMWARE"}
+SAFETY_MODE_NAMES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
+                     6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT",
+                     10: "VALIDATE_JOINT_ID", 11: "UNDEFINED_SAFETY_MODE",
+                     12: "AUTOMATIC_MODE_SAFEGUARD_STOP", 13: "SYSTEM_THREE_POSITION_ENABLING_STOP"}

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from reconvla_ur5.robot.interface import SERVO_GAIN_RANGE, SERVO_LOOKAHEAD_RANGE
 from reconvla_ur5.robot.kinematics import Kinematics
 
 MODES = ("enforce", "observe")
@@ -41,15 +42,15 @@ class Envelope:
     """Hard bounds on anything sent, independent of the safety mode.
 
     ``max_radius_m`` bounds the TCP distance from the base origin (the UR5 reaches 0.85 m from
-    its shoulder; beyond ~1.0 m nothing is physically meaningful). The servoL ranges are
-    ur_rtde's documented ones (lookahead 0.03–0.2 s, gain 100–2000).
+    its shoulder; beyond ~1.0 m nothing is physically meaningful). The servoL lookahead and
+    gain ranges are ur_rtde's (``robot.interface``).
     """
 
     max_radius_m: float = 1.2
     min_z_m: float = -0.5
     servo_time_s: tuple[float, float] = (0.001, 0.5)
-    lookahead_s: tuple[float, float] = (0.03, 0.2)
-    gain: tuple[float, float] = (100.0, 2000.0)
+    lookahead_s: tuple[float, float] = SERVO_LOOKAHEAD_RANGE
+    gain: tuple[float, float] = SERVO_GAIN_RANGE
     max_speed: float = 3.0
     max_acceleration: float = 10.0
 

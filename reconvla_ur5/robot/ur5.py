@@ -16,6 +16,8 @@ BASE_FRAME = "base_link"
 
 # Servo-stream rates of the two controller generations (Hz).
 CONTROL_RATE_HZ = {"cb": 125.0, "e": 500.0}
+# UR's rule: a protective stop may be unlocked from the dashboard this long after it occurred (s).
+UNLOCK_DELAY_S = 5.0
 
 
 def description_dir() -> Path:

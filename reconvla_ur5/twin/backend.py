@@ -31,7 +31,7 @@ safetystatus, robotmode, play, stop, polyscopeVersion, isInRemoteControl. Grippe
 activate, is_active, move, get_current_position, object_detected, move_and_wait_for_pos,
 opening_m, is_moving. A moveJ/moveL commanded while the arm moves first decelerates (at the
 new move's acceleration), then runs from rest: no blending. Not modelled: the dashboard's
-5 s wait before a protective stop may be unlocked (the RTDE server's dashboard adds it).
+5 s wait before a protective stop may be unlocked (``twin.server``'s dashboard adds it).
 """
 
 from __future__ import annotations
@@ -43,8 +43,8 @@ import numpy as np
 from reconvla_ur5.robot import interface as ur
 from reconvla_ur5.robot import ur5
 from reconvla_ur5.twin import constants as C
-from reconvla_ur5.twin.controller import (ROBOT_MODE_IDLE, ROBOT_MODE_POWER_OFF, JointMove, JointSpeed, LinearMove,
-                                         Servo, Speed, mat_to_pose, pose_to_mat, validate_range, validate_vector)
+from reconvla_ur5.twin.controller import (JointMove, JointSpeed, LinearMove, Servo, Speed, mat_to_pose, pose_to_mat,
+                                         validate_range, validate_vector)
 
 if TYPE_CHECKING:
     from reconvla_ur5.twin.twin import Twin
@@ -54,15 +54,9 @@ JOINT_VELOCITY_MAX = 3.14
 JOINT_ACCELERATION_MAX = 40.0
 TOOL_VELOCITY_MAX = 3.0
 TOOL_ACCELERATION_MAX = 150.0
-SERVO_LOOKAHEAD_RANGE = (0.03, 0.2)
-SERVO_GAIN_RANGE = (100.0, 2000.0)
 
 _MOVE_TIMEOUT_S = 300.0  # ur_rtde's wait for a non-realtime command
 _SETTLE_TIMEOUT_S = 1.0
-
-_SAFETY_NAMES = {ur.SAFETY_MODE_NORMAL: "NORMAL", ur.SAFETY_MODE_PROTECTIVE_STOP: "PROTECTIVE_STOP",
-                 ur.SAFETY_MODE_ROBOT_EMERGENCY_STOP: "ROBOT_EMERGENCY_STOP"}
-_ROBOT_MODE_NAMES = {ROBOT_MODE_POWER_OFF: "POWER_OFF", ROBOT_MODE_IDLE: "IDLE", ur.ROBOT_MODE_RUNNING: "RUNNING"}
 
 
 class TwinRTDEControl:
@@ -132,8 +126,8 @@ class TwinRTDEControl:
         ``speed``/``acceleration`` are unused, as in UR's servoj."""
         pose = validate_vector(pose, 6, "servoL pose")
         validate_range(time, 0.0, 10.0, "servoL time")
-        validate_range(lookahead_time, *SERVO_LOOKAHEAD_RANGE, "servoL lookahead_time")
-        validate_range(gain, *SERVO_GAIN_RANGE, "servoL gain")
+        validate_range(lookahead_time, *ur.SERVO_LOOKAHEAD_RANGE, "servoL lookahead_time")
+        validate_range(gain, *ur.SERVO_GAIN_RANGE, "servoL gain")
         with self._twin.lock:
             if not self._ready():
                 return False
@@ -153,8 +147,8 @@ class TwinRTDEControl:
         """servoL's joint-space twin: stream joint targets (rad), same filter and timing."""
         q = validate_vector(q, 6, "servoJ q")
         validate_range(time, 0.0, 10.0, "servoJ time")
-        validate_range(lookahead_time, *SERVO_LOOKAHEAD_RANGE, "servoJ lookahead_time")
-        validate_range(gain, *SERVO_GAIN_RANGE, "servoJ gain")
+        validate_range(lookahead_time, *ur.SERVO_LOOKAHEAD_RANGE, "servoJ lookahead_time")
+        validate_range(gain, *ur.SERVO_GAIN_RANGE, "servoJ gain")
         with self._twin.lock:
             if not self._ready():
                 return False
@@ -430,7 +424,7 @@ class TwinRTDEReceive:
 
     def getRobotStatus(self) -> int:
         """UR's robot_status_bits: 0 power on, 1 program running."""
-        powered = self._ctl.robot_mode != ROBOT_MODE_POWER_OFF
+        powered = self._ctl.robot_mode != ur.ROBOT_MODE_POWER_OFF
         return int(powered) | (int(self._ctl.program_running) << 1)
 
     def getSpeedScaling(self) -> float:
@@ -472,21 +466,21 @@ class TwinDashboard:
         """POWER_OFF → IDLE (not while the emergency stop is pressed)."""
         self._check()
         with self._twin.lock:
-            if self._ctl.robot_mode == ROBOT_MODE_POWER_OFF and not self._ctl.estop_pressed:
-                self._ctl.robot_mode = ROBOT_MODE_IDLE
+            if self._ctl.robot_mode == ur.ROBOT_MODE_POWER_OFF and not self._ctl.estop_pressed:
+                self._ctl.robot_mode = ur.ROBOT_MODE_IDLE
 
     def powerOff(self) -> None:
         self._check()
         with self._twin.lock:
             self._ctl.halt_program("powerOff")
             self._ctl.motion = None
-            self._ctl.robot_mode = ROBOT_MODE_POWER_OFF
+            self._ctl.robot_mode = ur.ROBOT_MODE_POWER_OFF
 
     def brakeRelease(self) -> None:
         """IDLE → RUNNING."""
         self._check()
         with self._twin.lock:
-            if self._ctl.robot_mode == ROBOT_MODE_IDLE:
+            if self._ctl.robot_mode == ur.ROBOT_MODE_IDLE:
                 self._ctl.robot_mode = ur.ROBOT_MODE_RUNNING
 
     def unlockProtectiveStop(self) -> None:
@@ -505,11 +499,11 @@ class TwinDashboard:
 
     def safetystatus(self) -> str:
         self._check()
-        return "Safetystatus: " + _SAFETY_NAMES.get(self._ctl.safety_mode, str(self._ctl.safety_mode))
+        return "Safetystatus: " + ur.SAFETY_MODE_NAMES.get(self._ctl.safety_mode, str(self._ctl.safety_mode))
 
     def robotmode(self) -> str:
         self._check()
-        return "Robotmode: " + _ROBOT_MODE_NAMES.get(self._ctl.robot_mode, str(self._ctl.robot_mode))
+        return "Robotmode: " + ur.ROBOT_MODE_NAMES.get(self._ctl.robot_mode, str(self._ctl.robot_mode))
 
     def play(self) -> None:
         """Start the program again (like ``reuploadScript``) when the arm may move; a running

@@ -81,6 +81,9 @@ URDF_JOINT_LIMIT_RAD = (2 * np.pi, 2 * np.pi, np.pi, 2 * np.pi, 2 * np.pi, 2 * n
 # Joint speed above which a Cartesian command counts as a singularity (rad/s).
 JOINT_SPEED_LIMIT_RADPS = (3.15, 3.15, 3.15, 3.2, 3.2, 3.2)
 # What the emulated controller answers to "PolyscopeVersion", per series (the in-process
-# backend and the dashboard server alike).
+# backend and the dashboard server alike), and the version in it as RTDE reports it
+# (ur_rtde picks its stream rate from the major: 3 CB, 5 e-series).
 POLYSCOPE_VERSION_TEXT = {"cb": "URSoftware 3.15.7.106331 (Dec 13 2021)",
                           "e": "URSoftware 5.11.1.108318 (Mar 23 2021)"}
+CONTROLLER_VERSION = {series: tuple(int(n) for n in text.split()[1].split("."))
+                      for series, text in POLYSCOPE_VERSION_TEXT.items()}

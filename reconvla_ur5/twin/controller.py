@@ -43,10 +43,6 @@ from reconvla_ur5.robot import ur5
 from reconvla_ur5.twin import constants as C
 from reconvla_ur5.twin import scene
 
-# UR robot modes (RTDE guide) beyond those in robot.interface.
-ROBOT_MODE_POWER_OFF = 3
-ROBOT_MODE_IDLE = 5
-
 _IK_POS_TOL_M = 1e-7
 _IK_ROT_TOL_RAD = 1e-6
 _IK_DAMPING = 1e-4
@@ -583,7 +579,7 @@ class Controller:
         self._freeze()
         self.estop_pressed = True
         self.safety_mode = ur.SAFETY_MODE_ROBOT_EMERGENCY_STOP
-        self.robot_mode = ROBOT_MODE_POWER_OFF
+        self.robot_mode = ur.ROBOT_MODE_POWER_OFF
         self.stop_reason = "emergency stop"
 
     def halt_program(self, reason: str, decelerate_s: float = 0.0) -> None:

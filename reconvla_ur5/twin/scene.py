@@ -33,7 +33,6 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
-from reconvla_ur5.conventions import CAMERAS  # noqa: F401  (the cameras the scene builds)
 from reconvla_ur5.robot import ur5
 from reconvla_ur5.twin import constants as C
 

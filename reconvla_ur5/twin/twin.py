@@ -20,7 +20,7 @@ runs it to the end of the period, a blocking ``moveL`` until the move is done,
 ``twin.sleep(dt)`` for ``dt`` — so runs are deterministic (bitwise, same commands → same
 trajectory) and faster than real time. ``clock="wall"``: a background thread steps
 physics in real time; every public method takes one lock, so the twin may be driven
-from several threads (the RTDE server does). Call ``close()`` (or use ``with``) to stop
+from several threads (``twin.server`` does). Call ``close()`` (or use ``with``) to stop
 the thread. Frames: world = UR base frame (``constants``).
 """
 
@@ -34,6 +34,7 @@ from typing import Callable, Mapping, Sequence
 import mujoco
 import numpy as np
 
+from reconvla_ur5.conventions import CAMERAS
 from reconvla_ur5.robot import ur5
 from reconvla_ur5.twin import constants as C
 from reconvla_ur5.twin import scene
@@ -249,8 +250,8 @@ class Twin:
     def render(self, camera: str = "scene") -> np.ndarray:
         """An RGB frame (H, W, 3) uint8 from camera ``scene`` or ``wrist`` at the scene's image size.
         Any thread may call it (one renderer per twin, behind the lock)."""
-        if camera not in scene.CAMERAS:
-            raise ValueError(f"Twin.render: camera must be one of {scene.CAMERAS}, got {camera!r}")
+        if camera not in CAMERAS:
+            raise ValueError(f"Twin.render: camera must be one of {CAMERAS}, got {camera!r}")
         with self.lock:
             if self._renderer is None:
                 height, width = self.image_size

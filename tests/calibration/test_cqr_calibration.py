@@ -11,6 +11,7 @@ import pytest
 
 from reconvla_ur5.calibration import cqr as cqr_cal
 from reconvla_ur5.calibration.cqr import demo_steps
+from reconvla_ur5.conventions import CAMERAS
 from reconvla_ur5.jobs.calibrate import main
 from reconvla_ur5.policy.compact import CompactFlowPolicy
 from reconvla_ur5.policy.dataset import load_demos
@@ -18,7 +19,6 @@ from reconvla_ur5.policy.protocol import Observation
 from reconvla_ur5.reliability.cqr import CQR
 
 SEEDS = 4
-CAMERAS = ("scene", "wrist")
 
 
 def _d_tau(demos_dir, policy, seed=0):

@@ -5,7 +5,6 @@ import pytest
 from support.cells import make_cell
 
 
-
 def write_spec(path, config, *, trials=2, max_steps=3, modes=("default", "cqr"), extra=""):
     path.write_text(f'''name = "tiny"
 experiment = "selection"

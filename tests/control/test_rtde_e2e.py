@@ -19,8 +19,6 @@ from reconvla_ur5.reliability.smd import SMD
 HOST = "127.0.0.2"
 
 
-
-
 @pytest.fixture
 def artifacts(tmp_path):
     torch.manual_seed(0)

@@ -2,13 +2,14 @@
 unlock) and the twin's scene — checked in its source and on a real twin scene."""
 
 import ast
+import time
 from pathlib import Path
 
 import pytest
 
 import reconvla_ur5.panel
 from reconvla_ur5.control.config import load_config
-from reconvla_ur5.control.operator import OperatorChannel, Trial
+from reconvla_ur5.control.operator import Answer, LoopStatus, OperatorChannel, Trial
 from reconvla_ur5.envs.task_env import TaskEnv
 from reconvla_ur5.panel import protocol as p
 from reconvla_ur5.panel import server
@@ -67,3 +68,28 @@ def test_snapshots_and_the_unlock_go_through_the_announced_arm_and_scene(env, tm
     assert panel._act(p.Command(0, p.UNLOCK))[0] == "Protective stop unlocked"
     assert not env.arm.status().protective_stopped
     assert panel._snapshot().unlock == (False, "the robot is not protective-stopped")
+
+
+@pytest.mark.parametrize("after, confirmed_needed", [("pause", False), ("halt", True)])
+def test_resume_needs_confirmation_after_a_halt_but_not_after_the_operators_own_pause(after, confirmed_needed):
+    """The panel reads whether a resume must be confirmed from the channel, which the loop sets
+    when it halts (pause: the operator's own stop, so no confirmation)."""
+    import threading
+
+    channel = OperatorChannel()
+    panel = Panel(channel)
+    answers = []
+    waiter = threading.Thread(target=lambda: answers.append(channel.wait_for_decision(
+        f"operator {after}", None, confirm_resume=after != "pause")))
+    waiter.start()
+    deadline = time.monotonic() + 5.0
+    while channel.status != LoopStatus.HALTED and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert panel._snapshot().resume_needs_confirmation is confirmed_needed
+    if confirmed_needed:
+        with pytest.raises(RuntimeError, match="needs the confirmation"):
+            panel._act(p.Command(0, p.RESUME))
+        assert channel.status == LoopStatus.HALTED
+    panel._act(p.Command(0, p.RESUME, {"confirmed": True} if confirmed_needed else {}))
+    waiter.join(5.0)
+    assert answers == [Answer.RESUME]

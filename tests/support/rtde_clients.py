@@ -1,6 +1,6 @@
 """Client scenarios with the real ur_rtde package against a twin-server, one JSON line out.
 
-``python -m support.rtde_clients SCENARIO --host 127.0.0.2`` runs one
+``.venv/bin/python tests/support/rtde_clients.py SCENARIO --host H`` runs one
 scenario and prints its measurements as one JSON object. Tests and ``bench/rtde.py`` run
 these in subprocesses under a timeout, because ur_rtde's ``RTDEReceiveInterface``
 constructor waits forever for the first data package.
@@ -472,7 +472,7 @@ def round_trip(host: str, args) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m support.rtde_clients",
+    parser = argparse.ArgumentParser(prog="tests/support/rtde_clients.py",
                                      description="Run one ur_rtde client scenario against a twin-server.")
     parser.add_argument("scenario", choices=sorted(SCENARIOS))
     parser.add_argument("--host", required=True)

@@ -94,7 +94,7 @@ def start_twin_server(host: str, *, series: str = "e", unlock_delay_s: float = 5
         _wait_ready(server, ready_timeout_s)
         yield server
     finally:
-        _stop(proc)
+        stop_process(proc)
 
 
 def _wait_ready(server: ServerProcess, timeout_s: float) -> None:
@@ -115,7 +115,7 @@ def _wait_ready(server: ServerProcess, timeout_s: float) -> None:
                 return
     finally:
         sel.close()
-    _stop(server.process)
+    stop_process(server.process)
     raise RuntimeError(f"twin-server on {server.host} did not become ready within {timeout_s:.0f} s "
                        f"(exit code {server.process.returncode}); output:\n" + "\n".join(server.output))
 
@@ -125,10 +125,11 @@ def _drain(server: ServerProcess) -> None:
         for line in server.process.stdout:
             server.output.append(line.rstrip("\n"))
     except (OSError, ValueError):
-        pass  # closed by _stop
+        pass  # closed by stop_process
 
 
-def _stop(proc: subprocess.Popen) -> None:
+def stop_process(proc: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL after 5 s; the pipe closed (a server subprocess of a test)."""
     if proc.poll() is None:
         proc.terminate()
         try:

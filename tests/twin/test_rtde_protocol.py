@@ -12,7 +12,7 @@ from reconvla_ur5.jobs.twin_server import main
 from reconvla_ur5.twin.server import protocol as P
 from reconvla_ur5.twin.server import registers as R
 from reconvla_ur5.twin.server.control_box import ControlBox, Session
-from reconvla_ur5.twin.server.dashboard import Dashboard
+from reconvla_ur5.twin.server.dashboard import DashboardServer
 from reconvla_ur5.twin.server.net import loopback_host
 from reconvla_ur5.twin.server.script import register_offset, script_function_name
 from reconvla_ur5.twin.server.twin_port import TwinPort
@@ -117,7 +117,7 @@ def test_loopback_only():
 # --- dashboard ------------------------------------------------------------------------------
 
 def test_dashboard_replies_as_polyscope(box):
-    dash = Dashboard(box, serial_number="20235500001")
+    dash = DashboardServer(box, serial_number="20235500001")
     assert dash.answer("PolyscopeVersion") == "URSoftware 5.11.1.108318 (Mar 23 2021)"
     assert dash.answer("get serial number") == "20235500001"
     assert dash.answer("robotmode") == "Robotmode: RUNNING"
@@ -140,11 +140,11 @@ def test_dashboard_replies_as_polyscope(box):
 
 
 def test_local_control_mode_says_so(box):
-    assert Dashboard(box, remote_control=False).answer("is in remote control") == "false"
+    assert DashboardServer(box, remote_control=False).answer("is in remote control") == "false"
 
 
 def test_dashboard_unlock_waits_out_the_delay(box, twin):
-    dash = Dashboard(box)
+    dash = DashboardServer(box)
     assert twin.control.triggerProtectiveStop()
     assert dash.answer("safetymode") == "Safetymode: PROTECTIVE_STOP"
     assert box.protective_stop_since is not None
@@ -156,7 +156,7 @@ def test_dashboard_unlock_waits_out_the_delay(box, twin):
 
 def test_cb_series_claims_polyscope_3_and_lacks_e_series_commands(twin):
     box = ControlBox(TwinPort(twin), series="cb")
-    dash = Dashboard(box)
+    dash = DashboardServer(box)
     assert box.rate_hz == 125.0 and box.controller_version[0] == 3
     assert dash.answer("PolyscopeVersion").startswith("URSoftware 3.15")
     assert dash.answer("get serial number").startswith("could not understand")

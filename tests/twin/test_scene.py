@@ -5,9 +5,10 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from reconvla_ur5.conventions import CAMERAS
 from reconvla_ur5.robot import ur5
 from reconvla_ur5.twin import constants as C
-from reconvla_ur5.twin.scene import CAMERAS, TCP_SITE, ObjectSpec, SceneOptions, build_scene
+from reconvla_ur5.twin.scene import TCP_SITE, ObjectSpec, SceneOptions, build_scene
 from reconvla_ur5.twin.twin import Twin
 
 CUBE = ObjectSpec("cube", "box", (0.02, 0.02, 0.02), 0.1, (0.8, 0.1, 0.1, 1.0), (0.45, 0.0, 0.02))

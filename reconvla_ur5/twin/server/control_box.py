@@ -17,6 +17,7 @@ from typing import Callable
 
 from reconvla_ur5.robot import interface as I
 from reconvla_ur5.robot import ur5
+from reconvla_ur5.twin.constants import CONTROLLER_VERSION
 from reconvla_ur5.twin.server import protocol as P
 from reconvla_ur5.twin.server.net import Connection
 from reconvla_ur5.twin.server.script import ControlScript
@@ -24,22 +25,15 @@ from reconvla_ur5.twin.server.twin_port import TwinPort
 
 log = logging.getLogger(__name__)
 
-RUNTIME_STATE_STOPPED = I.RUNTIME_STATE_STOPPED
-RUNTIME_STATE_PLAYING = I.RUNTIME_STATE_PLAYING
-
 # robot_status_bits and safety_status_bits (UR's RTDE guide).
 ROBOT_STATUS_POWER_ON = 1 << 0
 ROBOT_STATUS_PROGRAM_RUNNING = 1 << 1
 SAFETY_BIT = {1: 0, 2: 1, 3: 2, 4: 3, 5: 4, 6: 5, 7: 6}  # safety mode -> bit
 SAFETY_STATUS_EMERGENCY_STOPPED = 1 << 7
-ROBOT_MODE_POWER_OFF = 3
-ROBOT_MODE_RUNNING = I.ROBOT_MODE_RUNNING
 JOINT_MODE_RUNNING = 253
 JOINT_MODE_IDLE = 250
 JOINT_MODE_POWER_OFF = 239
 
-# Controller versions per series; ur_rtde picks its stream rate from the major (3: CB, 5: e-series).
-CONTROLLER_VERSION = {"cb": (3, 15, 7, 106331), "e": (5, 11, 1, 108318)}
 # Constant readings of a healthy, idle controller for variables the twin does not simulate.
 NOMINAL_VALUES: dict[str, object] = {
     "actual_main_voltage": 48.0, "actual_joint_voltage": [48.0] * 6,
@@ -75,7 +69,7 @@ class ControlBox:
     modes, the tick reads everything).
     """
 
-    def __init__(self, twin: TwinPort, series: str = "e", unlock_delay_s: float = 5.0):
+    def __init__(self, twin: TwinPort, series: str = "e", unlock_delay_s: float = ur5.UNLOCK_DELAY_S):
         if series not in CONTROLLER_VERSION:
             raise ValueError(f"--series: expected 'cb' or 'e', got {series!r}")
         self.twin = twin
@@ -145,11 +139,11 @@ class ControlBox:
     @property
     def runtime_state(self) -> int:
         playing = (self.program is not None and self.program.running) or self.urp_playing
-        return RUNTIME_STATE_PLAYING if playing else RUNTIME_STATE_STOPPED
+        return I.RUNTIME_STATE_PLAYING if playing else I.RUNTIME_STATE_STOPPED
 
     def can_run_program(self) -> tuple[bool, str]:
         """Whether a program may start now, and why not."""
-        if self.twin.robot_mode() != ROBOT_MODE_RUNNING:
+        if self.twin.robot_mode() != I.ROBOT_MODE_RUNNING:
             return False, "robot is not running (power on and release the brakes)"
         if self.twin.protective_stopped() or self.twin.emergency_stopped():
             return False, "robot is in a protective or emergency stop"
@@ -171,7 +165,7 @@ class ControlBox:
 
     def stop_program(self, reason: str) -> None:
         with self.lock:
-            was_running = self.runtime_state == RUNTIME_STATE_PLAYING
+            was_running = self.runtime_state == I.RUNTIME_STATE_PLAYING
             if self.program is not None:
                 self.program.halt(reason)
                 self.program = None
@@ -299,7 +293,7 @@ class ControlBox:
             self.protective_stop_since = now
         elif not stopped:
             self.protective_stop_since = None
-        if self.runtime_state != RUNTIME_STATE_PLAYING:
+        if self.runtime_state != I.RUNTIME_STATE_PLAYING:
             return
         if stopped or self.twin.emergency_stopped():
             self.stop_program("protective or emergency stop")
@@ -394,7 +388,7 @@ class ControlBox:
             "standard_analog_output0": lambda cache: self.analog_out[0],
             "standard_analog_output1": lambda cache: self.analog_out[1],
             "analog_io_types": lambda cache: self.analog_out_types << 2,
-            "actual_robot_voltage": lambda cache: 48.0 if mode(cache) > ROBOT_MODE_POWER_OFF else 0.0,
+            "actual_robot_voltage": lambda cache: 48.0 if mode(cache) > I.ROBOT_MODE_POWER_OFF else 0.0,
             "ft_raw_wrench": lambda cache: list(self.external_wrench),
         }
         if name in table:
@@ -412,8 +406,8 @@ class ControlBox:
         return lambda cache: zero
 
     def _robot_status_bits(self, robot_mode: int) -> int:
-        bits = ROBOT_STATUS_POWER_ON if robot_mode > ROBOT_MODE_POWER_OFF else 0
-        if self.runtime_state == RUNTIME_STATE_PLAYING:
+        bits = ROBOT_STATUS_POWER_ON if robot_mode > I.ROBOT_MODE_POWER_OFF else 0
+        if self.runtime_state == I.RUNTIME_STATE_PLAYING:
             bits |= ROBOT_STATUS_PROGRAM_RUNNING
         return bits
 
@@ -427,6 +421,6 @@ class ControlBox:
 
     @staticmethod
     def _joint_mode(robot_mode: int) -> int:
-        if robot_mode == ROBOT_MODE_RUNNING:
+        if robot_mode == I.ROBOT_MODE_RUNNING:
             return JOINT_MODE_RUNNING
-        return JOINT_MODE_IDLE if robot_mode > ROBOT_MODE_POWER_OFF else JOINT_MODE_POWER_OFF
+        return JOINT_MODE_IDLE if robot_mode > I.ROBOT_MODE_POWER_OFF else JOINT_MODE_POWER_OFF

@@ -11,24 +11,18 @@ from __future__ import annotations
 import logging
 import time
 
+from reconvla_ur5.robot.interface import ROBOT_MODE_NAMES, RUNTIME_STATE_PLAYING, SAFETY_MODE_NAMES
 from reconvla_ur5.twin.constants import POLYSCOPE_VERSION_TEXT
-from reconvla_ur5.twin.server.control_box import RUNTIME_STATE_PLAYING, ControlBox
+from reconvla_ur5.twin.server.control_box import ControlBox
 from reconvla_ur5.twin.server.net import Connection
 
 log = logging.getLogger(__name__)
 
 WELCOME = "Connected: Universal Robots Dashboard Server"
-ROBOT_MODE_NAMES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING",
-                    3: "POWER_OFF", 4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING",
-                    8: "UPDATING_FIRMWARE"}
-SAFETY_MODE_NAMES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
-                     6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT",
-                     10: "VALIDATE_JOINT_ID", 11: "UNDEFINED_SAFETY_MODE",
-                     12: "AUTOMATIC_MODE_SAFEGUARD_STOP", 13: "SYSTEM_THREE_POSITION_ENABLING_STOP"}
 MAX_LINE_BYTES = 4096
 
 
-class Dashboard:
+class DashboardServer:
     """Answers dashboard commands against one control box."""
 
     def __init__(self, box: ControlBox, serial_number: str = "20235500001", remote_control: bool = True):
@@ -132,7 +126,7 @@ class Dashboard:
         return f"could not understand: '{cmd}'"
 
 
-def handle(dashboard: Dashboard, conn: Connection) -> None:
+def handle(dashboard: DashboardServer, conn: Connection) -> None:
     """Serve one dashboard client until it disconnects or sends ``quit``."""
     conn.send((WELCOME + "\n").encode())
     buffer = bytearray()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 
+from reconvla_ur5.robot import ur5
 from reconvla_ur5.robot.robotiq import PORT as GRIPPER_PORT
 from reconvla_ur5.robot.robotiq import URCapServer
 from reconvla_ur5.twin.server import dashboard
@@ -27,16 +28,16 @@ class TwinServer:
 
     ``series`` picks the controller generation the server claims: ``"e"`` (PolyScope 5.11,
     500 Hz) or ``"cb"`` (3.15, 125 Hz). ``unlock_delay_s`` is how long after a protective
-    stop the dashboard refuses to unlock it (5 s on a real controller).
+    stop the dashboard refuses to unlock it (``ur5.UNLOCK_DELAY_S`` on a real controller).
     """
 
-    def __init__(self, twin, host: str = "127.0.0.1", series: str = "e", unlock_delay_s: float = 5.0,
+    def __init__(self, twin, host: str = "127.0.0.1", series: str = "e", unlock_delay_s: float = ur5.UNLOCK_DELAY_S,
                  serial_number: str = "20235500001", remote_control: bool = True, gripper: bool = False):
         self.host = loopback_host(host)
         self.port = TwinPort(twin)
         self.box = ControlBox(self.port, series=series, unlock_delay_s=unlock_delay_s)
-        self.dashboard = dashboard.Dashboard(self.box, serial_number=serial_number,
-                                             remote_control=remote_control)
+        self.dashboard = dashboard.DashboardServer(self.box, serial_number=serial_number,
+                                                   remote_control=remote_control)
         self._listeners: list[Listener] = []
         handlers = [(DASHBOARD_PORT, lambda c: dashboard.handle(self.dashboard, c), "dashboard"),
                     (SCRIPT_PORT, lambda c: script.handle(self.box, c), "script"),

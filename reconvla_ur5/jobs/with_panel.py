@@ -51,6 +51,7 @@ def serve_run(args, cfg, start, command: str = "run") -> int:
     """``run --panel``: serve the panel; each Start calls ``start(cfg, settings, channel, out)``,
     which runs the episodes (``control.episode.run_episodes``) of ``cfg`` with the panel's
     mode and K, and its task, condition, episodes and seed in ``settings``."""
+    from reconvla_ur5.control.build import judged_by_operator
     from reconvla_ur5.control.operator import OperatorChannel
     from reconvla_ur5.envs.conditions import condition_names
     from reconvla_ur5.envs.tasks import task_names
@@ -71,7 +72,7 @@ def serve_run(args, cfg, start, command: str = "run") -> int:
                            episodes=args.episodes, seed=args.seed)
     panel = Panel(channel, settings=settings, choices=Choices(tuple(task_names()), tuple(condition_names())),
                   start_run=start_run, host=args.panel_host, port=args.panel_port, token=args.panel_token,
-                  label_trials=args.label_trials or cfg.robot.kind == "ur5")
+                  label_trials=args.label_trials or judged_by_operator(cfg))
     return _serve(panel, args, starts, settings, command)
 
 
