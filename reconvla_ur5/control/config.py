@@ -55,8 +55,6 @@ class RobotConfig:
     rtde_rt_priority: int = -1
 
 
-
-
 @dataclass(frozen=True)
 class PolicyConfig:
     """``compact`` / ``pi0``: a checkpoint folder loaded in this process. ``remote``: a policy
@@ -155,13 +153,16 @@ class LoopConfig:
             raise ValueError(f"{where}: [policy] kind: expected one of {POLICY_KINDS}, got {self.policy.kind!r}")
         p = self.policy
         if p.kind == "remote":
-            if not (isinstance(p.port, int) and 0 < p.port < 65536):
+            if not (isinstance(p.port, int) and not isinstance(p.port, bool) and 0 < p.port < 65536):
                 raise ValueError(f"{where}: [policy] port: expected 1..65535, got {p.port!r}")
             for name in ("timeout_s", "connect_timeout_s"):
                 value = getattr(p, name)
                 if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                     raise ValueError(f"{where}: [policy] {name}: expected a positive number of seconds, got {value!r}")
-            if not (isinstance(p.latent_steps, int) and p.latent_steps >= 1):
+            if not p.timeout_s < self.loop.decision_timeout_s:
+                raise ValueError(f"{where}: [policy] timeout_s ({p.timeout_s} s) must be below [loop] decision_timeout_s "
+                                 f"({self.loop.decision_timeout_s} s), or the watchdog halts before a late reply holds")
+            if not (isinstance(p.latent_steps, int) and not isinstance(p.latent_steps, bool) and p.latent_steps >= 1):
                 raise ValueError(f"{where}: [policy] latent_steps: expected a positive integer, got {p.latent_steps!r}")
         r = self.reliability
         if r.mode not in SELECTION_MODES:

@@ -219,10 +219,13 @@ class ControlLoop:
         meta = dict(meta or {})
         ep = _Episode(instruction, torch.Generator().manual_seed(seed), np.random.default_rng(seed), writer,
                       Watchdog(self.timing.decision_timeout_s, self._on_watchdog))
-        self.policy.reset()
         self._watchdog_error = None
         self.operator.set_status(LoopStatus.RUNNING)
         try:
+            try:  # before the arm starts: a policy that cannot reset ends the episode with 0 steps
+                self.policy.reset()
+            except (RuntimeError, ValueError) as err:
+                raise _EndEpisode(f"policy_error: {type(err).__name__}: {err}", fault=True) from err
             self.arm.start()
             ep.watchdog.start()
             for step in range(max_steps):
@@ -367,7 +370,8 @@ class ControlLoop:
         if request == Request.ABORT:
             raise _EndEpisode("aborted by the operator")
         ep.watchdog.pause()
-        answer = self.operator.wait_for_decision(r.detail, self.timing.halt_timeout_s, keepalive=self.arm.keepalive)
+        answer = self.operator.wait_for_decision(r.detail, self.timing.halt_timeout_s, keepalive=self.arm.keepalive,
+                                                 confirm_resume=request != Request.PAUSE)
         if answer != Answer.RESUME:
             raise _EndEpisode(f"operator {request}, then {answer}")
         self.arm.resume()

@@ -12,7 +12,6 @@ on serving. Loopback by default; any other bind address needs a token
 from __future__ import annotations
 
 import hashlib
-import hmac
 import logging
 import threading
 import time
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from reconvla_ur5.access import require_token_for, token_matches
 from reconvla_ur5.conventions import ACTION_DIM, STATE_DIM
 from reconvla_ur5.policy.protocol import Observation
 from reconvla_ur5.policy.remote.wire import (DEFAULT_MAX_MESSAGE_BYTES, PROTOCOL, Metadata, WireError, field, pack,
@@ -66,7 +66,8 @@ def _observation(msg: dict, cameras: tuple[str, ...]) -> Observation:
     state = obs.get("state")
     if not (isinstance(state, np.ndarray) and state.shape == (STATE_DIM,) and np.all(np.isfinite(state))):
         raise WireError(f"sample: observation.state must be {STATE_DIM} finite numbers")
-    return Observation(images={c: images[c] for c in cameras}, state=state.astype(np.float64),
+    # decoded arrays are read-only views of the message: copy, a policy may write to its inputs
+    return Observation(images={c: images[c].copy() for c in cameras}, state=state.astype(np.float64),
                        instruction=field(obs, "instruction", str, "a string"),
                        stamp_s=float(obs.get("stamp_s") or 0.0))
 
@@ -78,11 +79,10 @@ class PolicyServer:
                  token: str | None = None, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
         from websockets.sync.server import serve
 
-        from reconvla_ur5.access import require_token_for
-
         require_token_for(host, token, what="policy server", flag="--token", noun="a client token")
         self.policy, self.metadata, self.token = policy, metadata, token
         self._lock = threading.Lock()  # one model: decisions of several robots take turns
+        self._connections: set = set()
         self._server = serve(self._handle, host, port, max_size=max_message_bytes, compression=None)
         self.host, self.port = self._server.socket.getsockname()[:2]
         self._thread = threading.Thread(target=self._server.serve_forever, name="policy-server", daemon=True)
@@ -92,7 +92,10 @@ class PolicyServer:
         return self
 
     def stop(self) -> None:
+        """Stop accepting, close every connection (its robot sees the server gone), join."""
         self._server.shutdown()
+        for ws in list(self._connections):
+            ws.close(code=1001, reason="server stopping")
         self._thread.join(timeout=5.0)
 
     def __enter__(self):
@@ -104,6 +107,7 @@ class PolicyServer:
     # ------------------------------------------------------------------ one connection
     def _handle(self, ws) -> None:
         peer = ws.remote_address
+        self._connections.add(ws)
         try:
             if not self._handshake(ws):
                 return
@@ -111,6 +115,8 @@ class PolicyServer:
                 ws.send(pack(self._answer(payload)))
         except Exception as err:  # a connection's end, however abrupt, must not end the server
             log.info("policy-server: connection %s ended: %s", peer, err)
+        finally:
+            self._connections.discard(ws)
 
     def _handshake(self, ws) -> bool:
         try:
@@ -119,7 +125,8 @@ class PolicyServer:
                 raise WireError(f"expected 'hello' first, got {hello['type']!r}")
             if hello.get("protocol") != PROTOCOL:
                 raise WireError(f"protocol {hello.get('protocol')!r} not served (this server speaks {PROTOCOL})")
-            if self.token is not None and not hmac.compare_digest(str(hello.get("token") or ""), self.token):
+            if self.token is not None and not token_matches(hello.get("token") if isinstance(hello.get("token"), str)
+                                                            else None, self.token):
                 raise WireError("wrong or missing token")
         except (WireError, TimeoutError) as err:
             log.warning("policy-server: refused %s: %s", ws.remote_address, err)

@@ -71,7 +71,7 @@ class Metadata:
 
 def _encode_default(obj):
     if isinstance(obj, np.ndarray):
-        arr = np.ascontiguousarray(obj)
+        arr = np.ascontiguousarray(obj).reshape(obj.shape)  # ascontiguousarray makes 0-d arrays 1-d
         dtype = arr.dtype.newbyteorder("<") if arr.dtype.byteorder == ">" else arr.dtype
         if dtype.str not in ALLOWED_DTYPES:
             raise TypeError(f"array dtype {arr.dtype} cannot travel (numeric dtypes only)")
