@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout: configs/, tasks/, sim/, checkpoints/
+
 
 def read_toml(path: str | Path, what: str = "file") -> dict:
     """The parsed TOML at ``path``; ``ValueError`` naming the file when it is missing or malformed."""

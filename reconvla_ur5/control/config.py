@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from reconvla_ur5.conventions import CAMERAS
-from reconvla_ur5.files import read_toml
+from reconvla_ur5.files import REPO_ROOT, read_toml
 from reconvla_ur5.reliability.selection import MODES as SELECTION_MODES
 from reconvla_ur5.robot.arm import ServoConfig
 from reconvla_ur5.robot.kinematics import KinematicsConfig
@@ -37,7 +37,6 @@ from reconvla_ur5.robot.safety import Envelope, SafetyConfig
 ROBOT_KINDS = ("twin", "ur5")
 POLICY_KINDS = ("compact", "pi0", "remote")
 ON_HALT = ("abort", "wait")
-REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CONFIG = REPO_ROOT / "configs" / "sim.toml"
 
 

@@ -11,9 +11,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from reconvla_ur5.files import read_toml
+from reconvla_ur5.files import REPO_ROOT, read_toml
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 CATALOGUE_PATH = REPO_ROOT / "sim" / "objects.toml"
 SHAPES = ("box", "cylinder")
 

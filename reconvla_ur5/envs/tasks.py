@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from reconvla_ur5.files import read_toml
-from reconvla_ur5.envs.objects import REPO_ROOT, catalogue_entry
+from reconvla_ur5.envs.objects import catalogue_entry
+from reconvla_ur5.files import REPO_ROOT, read_toml
 
 TASKS_DIR = REPO_ROOT / "tasks"
 WORKSPACE_PATH = TASKS_DIR / "workspace.toml"

@@ -27,16 +27,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Sequence
 
 import mujoco
 import numpy as np
 
+from reconvla_ur5.files import REPO_ROOT
 from reconvla_ur5.robot import ur5
 from reconvla_ur5.twin import constants as C
 
-SIM_ASSETS_DIR = Path(__file__).resolve().parents[2] / "sim"
+SIM_ASSETS_DIR = REPO_ROOT / "sim"
 GRIPPER_XML = SIM_ASSETS_DIR / "gripper_2f85.xml"
 GRIPPER_PREFIX = "gripper/"
 TCP_SITE = GRIPPER_PREFIX + "tcp"
