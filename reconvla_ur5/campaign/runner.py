@@ -285,7 +285,7 @@ class _Progress:
     """Two tqdm bars: cells complete and trials complete."""
 
     def __init__(self, spec: CampaignSpec, store: CampaignStore, enabled: bool):
-        self.spec, self.cells, self.trials = spec, None, None
+        self.spec, self.cells, self.trials, self.postfix = spec, None, None, {}
         if not enabled:
             return
         from tqdm import tqdm
@@ -297,6 +297,12 @@ class _Progress:
         self.trials = tqdm(total=len(spec.cells) * spec.trials, initial=sum(done.values()), desc="trials",
                            unit="trial", position=1, file=sys.stderr)
 
+    def running(self, done: int, running: int) -> None:
+        """A backend's count of trials in flight, shown beside the last one."""
+        if self.trials is not None:
+            self.postfix["running"] = running
+            self.trials.set_postfix(self.postfix, refresh=False)
+
     def update(self, row: dict) -> None:
         if self.trials is None:
             return
@@ -304,8 +310,8 @@ class _Progress:
         if self.per_cell[row["cell"]] == self.spec.trials:
             self.cells.update(1)
         self.successes += bool(row.get("success"))
-        self.trials.set_postfix({"last": f"{row['cell']}#{row['trial']}", "ok_this_run": self.successes},
-                                refresh=False)
+        self.postfix.update(last=f"{row['cell']}#{row['trial']}", ok_this_run=self.successes)
+        self.trials.set_postfix(self.postfix, refresh=False)
         self.trials.update(1)
 
     def close(self) -> None:
@@ -314,16 +320,27 @@ class _Progress:
                 bar.close()
 
 
-def run_campaign(spec: CampaignSpec, out: Path, *, resume: bool = False, workers: int = 1, progress: bool = True,
-                 operator_factory=None, log=print) -> list[dict]:
+BACKENDS = ("local", "ray")
+
+
+def run_campaign(spec: CampaignSpec, out: Path, *, resume: bool = False, workers: int | None = 1,
+                 progress: bool = True, operator_factory=None, log=print, backend: str = "local",
+                 address: str | None = None) -> list[dict]:
     """Run every trial of ``spec`` without a row under ``out``; returns all rows.
 
-    ``operator_factory(job) -> OperatorChannel`` (optional, ``workers == 1`` only) gives each
-    trial the channel a panel watches and answers halts through."""
-    if not (isinstance(workers, int) and workers >= 1):
+    ``backend`` ``local``: ``workers`` processes of this machine; ``ray``: actors on the Ray
+    cluster at ``address`` (``None``: a local one), ``workers`` of them (``None``: one per
+    cluster CPU; ``campaign.ray_backend``). ``operator_factory(job) -> OperatorChannel``
+    (optional, local with ``workers == 1`` only) gives each trial the channel a panel watches
+    and answers halts through."""
+    if backend not in BACKENDS:
+        raise ValueError(f"--backend: expected one of {BACKENDS}, got {backend!r}")
+    if not ((workers is None and backend == "ray") or (isinstance(workers, int) and workers >= 1)):
         raise ValueError(f"--workers: expected a positive integer, got {workers!r}")
-    if operator_factory is not None and workers != 1:
+    if operator_factory is not None and (workers != 1 or backend != "local"):
         raise ValueError("an operator panel watches one trial at a time: use --workers 1 with it")
+    if address is not None and backend != "ray":
+        raise ValueError("--address: names a Ray cluster; it needs --backend ray")
     store = CampaignStore(out)
     meta = None
     if store.exists():
@@ -341,14 +358,25 @@ def run_campaign(spec: CampaignSpec, out: Path, *, resume: bool = False, workers
             "runs": (meta or {}).get("runs", [])}
     jobs, interrupted = plan(spec, store, resume)
     meta["runs"].append({"started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "workers": workers,
+                         "backend": backend,
                          "trials_per_cell": spec.trials, "pending": len(jobs), "interrupted": interrupted})
     store.write_campaign(meta)
     store.clear_staging()
     for name in interrupted:
         log(f"re-running interrupted trial {name}")
     bar = _Progress(spec, store, progress)
+
+    def commit(row: dict, staged: str) -> None:
+        store.commit(row["cell"], row["trial"], Path(staged), row)
+        bar.update(row)
+
     try:
-        if workers == 1 or len(jobs) <= 1:
+        if backend == "ray":
+            from reconvla_ur5.campaign.ray_backend import run_jobs
+
+            run_jobs(spec, provenance, store.root, jobs, commit, address=address, workers=workers,
+                     on_progress=bar.running)
+        elif workers == 1 or len(jobs) <= 1:
             global _WORKER
             same = _WORKER is not None and {k: _WORKER.spec_json[k] for k in ("config", "overrides", "scorers")} \
                 == {k: spec.to_json()[k] for k in ("config", "overrides", "scorers")}
@@ -356,9 +384,7 @@ def run_campaign(spec: CampaignSpec, out: Path, *, resume: bool = False, workers
                 init_worker_process(die_with_parent=False)  # this is the campaign's own process
                 _WORKER = _Worker(spec.to_json())
             for job in jobs:
-                row, staged = run_trial(job, operator_factory(job) if operator_factory else None)
-                store.commit(row["cell"], row["trial"], Path(staged), row)
-                bar.update(row)
+                commit(*run_trial(job, operator_factory(job) if operator_factory else None))
         else:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -367,9 +393,7 @@ def run_campaign(spec: CampaignSpec, out: Path, *, resume: bool = False, workers
                                      initializer=_init_worker, initargs=(spec.to_json(),)) as pool:
                 futures = [pool.submit(_pool_trial, job) for job in jobs]
                 for fut in as_completed(futures):
-                    row, staged = fut.result()
-                    store.commit(row["cell"], row["trial"], Path(staged), row)
-                    bar.update(row)
+                    commit(*fut.result())
     finally:
         bar.close()
         store.write_summary(meta)
