@@ -21,7 +21,7 @@ import shutil
 from pathlib import Path
 from typing import Callable
 
-MAX_RETRIES = 3  # per trial: actor restarts and method retries after a crash
+MAX_RETRIES = 3  # per trial: method retries after a crash (the actor itself restarts as often as needed)
 
 
 def content_hashes(spec) -> dict[str, str]:
@@ -57,27 +57,37 @@ def check_same_files(expected: dict[str, str], here: dict[str, str]) -> None:
 def _trial_runner_class():
     import ray
 
-    @ray.remote(num_cpus=1, max_restarts=MAX_RETRIES, max_task_retries=MAX_RETRIES)
+    @ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=MAX_RETRIES)
     class TrialRunner:
         """One warm worker: the set-up of a local pool worker, plus the provenance check."""
 
         def __init__(self, spec, provenance: dict, files: dict[str, str], root: str):
-            from reconvla_ur5.campaign import runner
+            self._args = (spec, provenance, files, root)
 
-            # before a trial runs: refuse to run on files other than the driver's
-            runner.check_same_artifacts(provenance, runner.check_artifacts(spec), Path(root))
-            check_same_files(files, content_hashes(spec))
-            runner._init_worker(spec.to_json())
-
-        def pid(self) -> int:
+        def check(self) -> int:
+            """Refuse (``ValueError``) to run on files other than the driver's, then load the
+            worker's state; the process id. A method, not the constructor: Ray hands a
+            method's exception back as itself, a constructor's only as text."""
             import os
 
+            from reconvla_ur5.campaign import runner
+
+            spec, provenance, files, root = self._args
+            try:
+                runner.check_same_artifacts(provenance, runner.check_artifacts(spec), Path(root))
+            except ValueError as err:
+                raise ValueError(f"ray worker {_node_ip()}: {err}") from None
+            check_same_files(files, content_hashes(spec))
+            runner._init_worker(spec.to_json())
             return os.getpid()
 
         def run(self, job: dict) -> tuple[dict, str]:
             from reconvla_ur5.campaign import runner
             from reconvla_ur5.campaign.spec import Cell
             from reconvla_ur5.campaign.store import CampaignStore, trial_name
+
+            if runner._WORKER is None:  # a restarted actor: Ray ran the constructor, not check()
+                self.check()
 
             # a retry after a crash starts clean: the staging folder is this trial's alone
             name = trial_name(Cell(**job["cell"]).id, job["index"])
@@ -95,19 +105,34 @@ def _node_ip() -> str:
     return ray.util.get_node_ip_address()
 
 
-def connect(address: str | None, workers: int | None) -> int:
-    """Join the cluster at ``address`` (``auto``, ``ray://host:10001``, ``host:6379``) or start
-    a local one with ``workers`` CPUs; returns the CPUs the campaign will use."""
+def connect(address: str | None, workers: int | None) -> bool:
+    """Join the cluster at ``address`` (``auto``, ``ray://host:10001``, ``host:6379``), or start
+    a local one with ``workers`` CPUs (never joining one that ``RAY_ADDRESS`` names by
+    accident); a session this process already has is used as it is. Whether this call
+    started the session."""
     import ray
 
     if ray.is_initialized():
-        ray.shutdown()
+        return False
     if address:
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
     else:
-        ray.init(num_cpus=workers or None, include_dashboard=False, log_to_driver=False)
-    cpus = int(ray.cluster_resources().get("CPU", 1))
-    return max(1, min(cpus, workers)) if workers else cpus
+        ray.init(address="local", num_cpus=workers or None, include_dashboard=False, log_to_driver=False)
+    return True
+
+
+def actor_count(workers: int | None) -> int:
+    """``workers`` actors (those the cluster cannot place yet wait for its workers, or the
+    autoscaler), else one per CPU the cluster has now."""
+    import ray
+
+    if workers:
+        return workers
+    cpus = int(ray.cluster_resources().get("CPU", 0))
+    if cpus < 1:
+        raise ValueError("ray: the cluster has no CPU yet; start its workers first or give --workers N "
+                         "(the actors wait for room)")
+    return cpus
 
 
 def run_jobs(spec, provenance: dict, root: Path, jobs: list[dict], commit: Callable[[dict, str], None],
@@ -121,12 +146,18 @@ def run_jobs(spec, provenance: dict, root: Path, jobs: list[dict], commit: Calla
 
     if not jobs:
         return
-    n = min(connect(address, workers), len(jobs))
+    started = connect(address, workers)
+    try:
+        n = min(actor_count(workers), len(jobs))
+    except ValueError:
+        if started:
+            ray.shutdown()
+        raise
     runner_cls = _trial_runner_class()
     files = content_hashes(spec)
     actors = [runner_cls.remote(spec, provenance, files, str(root)) for _ in range(n)]
     try:
-        ray.get([a.pid.remote() for a in actors])  # a refused provenance surfaces here, before any trial
+        ray.get([a.check.remote() for a in actors])  # a refused provenance surfaces here, before any trial
         pool = ActorPool(actors)
         done = 0
         for row, staged in pool.map_unordered(lambda actor, job: actor.run.remote(job), jobs):
@@ -135,7 +166,8 @@ def run_jobs(spec, provenance: dict, root: Path, jobs: list[dict], commit: Calla
             if on_progress is not None:
                 on_progress(done, min(n, len(jobs) - done))
     except ray.exceptions.RayActorError as err:
-        raise RuntimeError(f"ray: a trial worker failed after {MAX_RETRIES} restarts: {err}") from None
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ConnectionError(f"ray: a trial failed after {MAX_RETRIES} retries: {first}") from None
     except ray.exceptions.RayTaskError as err:
         cause = err.cause if getattr(err, "cause", None) is not None else err
         if isinstance(cause, ValueError):  # a refused provenance or a bad spec: the worker's own message
@@ -144,4 +176,5 @@ def run_jobs(spec, provenance: dict, root: Path, jobs: list[dict], commit: Calla
     finally:
         for a in actors:
             ray.kill(a)
-        ray.shutdown()
+        if started:
+            ray.shutdown()

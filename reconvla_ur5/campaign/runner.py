@@ -341,7 +341,7 @@ def run_campaign(spec: CampaignSpec, out: Path, *, resume: bool = False, workers
         raise ValueError("an operator panel watches one trial at a time: use --workers 1 with it")
     if address is not None and backend != "ray":
         raise ValueError("--address: names a Ray cluster; it needs --backend ray")
-    store = CampaignStore(out)
+    store = CampaignStore(Path(out).resolve())  # workers elsewhere (Ray) see the same absolute path
     meta = None
     if store.exists():
         if not resume:
