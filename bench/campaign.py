@@ -55,6 +55,7 @@ sys.path.insert(0, str(REPO))
 from reconvla_ur5.campaign import runner  # noqa: E402
 from reconvla_ur5.campaign.spec import CampaignSpec, load_spec  # noqa: E402
 from reconvla_ur5.campaign.store import CampaignStore  # noqa: E402
+from reconvla_ur5.files import write_text_atomic  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 PAGE_KB = os.sysconf("SC_PAGE_SIZE") // 1024
@@ -729,10 +730,7 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join(lines)
     print(text)
     if args.write is not None:
-        out = args.write if args.write.is_absolute() else Path.cwd() / args.write
-        tmp_out = out.with_name(f".{out.name}.tmp")
-        tmp_out.write_text(text)
-        tmp_out.replace(out)
+        out = write_text_atomic(args.write if args.write.is_absolute() else Path.cwd() / args.write, text)
         print(f"wrote {out}")
     same = all(r["outcomes"] == runs[0]["outcomes"] for r in runs)
     if not same:

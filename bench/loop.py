@@ -38,6 +38,7 @@ from reconvla_ur5.reliability.smd import SMD  # noqa: E402
 from reconvla_ur5.conventions import ACTION_DIM, POSE_DIMS, STATE_DIM, state_from_tcp_pose, target_from_action  # noqa: E402
 from reconvla_ur5.robot.ur5 import CONTROL_RATE_HZ  # noqa: E402
 from reconvla_ur5.twin.twin import Twin  # noqa: E402
+from reconvla_ur5.files import write_text_atomic  # noqa: E402
 
 K, CHUNK = 10, 8
 
@@ -186,9 +187,7 @@ def main(argv=None) -> int:
               "ur_rtde's `waitPeriod` is C++. The overhead table is the reliability layer's whole cost per "
               "decision next to a policy that takes tens of milliseconds (compact, CPU) or more (π0).",
               "", "Timings depend on the machine's load; they are not asserted by any test.", ""]
-    tmp = args.out.with_name(args.out.name + ".tmp")
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, args.out)
+    write_text_atomic(args.out, "\n".join(lines))
     print("\n".join(lines))
     return 0
 

@@ -26,6 +26,7 @@ import torch
 from reconvla_ur5.conventions import ACTION_DIM, STATE_DIM
 from reconvla_ur5.reliability import CQR, SMD, features, select, smd_threshold_quantile
 from reconvla_ur5.reliability.synthetic import heteroscedastic_data
+from reconvla_ur5.files import write_text_atomic
 
 K, L = 10, 1024
 
@@ -159,10 +160,7 @@ def main(argv: list[str]) -> int:
     secs, epochs, _ = next(iter(fits.values()))
     lines += ["Fit time scales with the epochs early stopping allows; the cap of 20 epochs "
               f"would take ≈ {secs / epochs * 20:.0f} s at this run's pace.", ""]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".tmp")
-    tmp.write_text("\n".join(lines))
-    tmp.replace(args.out)
+    write_text_atomic(args.out, "\n".join(lines))
     print("\n".join(lines))
     return 0
 

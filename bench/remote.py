@@ -42,6 +42,7 @@ import torch  # noqa: E402
 
 from reconvla_ur5.control.build import load_policy  # noqa: E402
 from reconvla_ur5.control.config import load_config  # noqa: E402
+from reconvla_ur5.files import write_text_atomic  # noqa: E402
 from reconvla_ur5.policy.protocol import Observation  # noqa: E402
 from reconvla_ur5.policy.remote import wire  # noqa: E402
 from reconvla_ur5.policy.remote.client import RemotePolicy, check_compatible  # noqa: E402
@@ -502,10 +503,7 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join(lines)
     print(text)
     if args.write is not None:
-        out = args.write if args.write.is_absolute() else Path.cwd() / args.write
-        tmp_out = out.with_name(f".{out.name}.tmp")
-        tmp_out.write_text(text)
-        tmp_out.replace(out)
+        out = write_text_atomic(args.write if args.write.is_absolute() else Path.cwd() / args.write, text)
         print(f"wrote {out}")
     bad = [key for key, c in cells.items() if c.mismatches]
     if bad:

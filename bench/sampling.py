@@ -35,6 +35,7 @@ from reconvla_ur5.policy.pi0_reduced import (REDUCED_ARCH, build_byte_tokenizer,
                                              build_reduced_pi0, make_pi0_processors,
                                              sim_dataset_stats, sim_pi0_config)
 from reconvla_ur5.policy.protocol import Observation, Policy  # noqa: E402
+from reconvla_ur5.files import write_text_atomic  # noqa: E402
 
 K = 10
 # pi0_base's three cameras: two fed by ours, the third passed as LeRobot's masked empty image
@@ -279,9 +280,7 @@ def main(argv: list[str] | None = None) -> int:
             "with random weights straight onto the GPU: about 16 GB of GPU memory at peak while the float32 initialisation is cast to bf16, 8 GB after) and "
             "writes `docs/bench-sampling-full-size.md`:", "",
             "    .venv/bin/python bench/sampling.py --full-size --device cuda --repeats 20", ""]
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text("\n".join(lines))
-    tmp.replace(out)
+    write_text_atomic(out, "\n".join(lines))
     print("\n".join(lines))
     print(f"wrote {out}")
     return 0

@@ -28,6 +28,7 @@ from reconvla_ur5.conventions import CAMERAS  # noqa: E402
 from reconvla_ur5.robot.ur5 import CONTROL_RATE_HZ  # noqa: E402
 from reconvla_ur5.twin.scene import ObjectSpec, SceneOptions, build_scene  # noqa: E402
 from reconvla_ur5.twin.twin import Twin  # noqa: E402
+from reconvla_ur5.files import write_text_atomic  # noqa: E402
 
 # Four tabletop objects, as a task scene has.
 OBJECTS = [
@@ -176,10 +177,7 @@ def main(argv: list[str] | None = None) -> int:
               "Demonstrations recorded per minute are measured on the recording side: "
               "`bench/demos.py`, figures in `docs/bench-demos.md`.", ""]
     text = "\n".join(lines)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(args.out.suffix + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(args.out)
+    write_text_atomic(args.out, text)
     print(text)
     return 0
 

@@ -51,8 +51,8 @@ def json_safe(value):
     return value
 
 
-def write_json_atomic(path: str | Path, data, *, indent: int = 2, durable: bool = False) -> Path:
-    """Write ``data`` (made :func:`json_safe`) to ``path`` through a temporary name.
+def write_text_atomic(path: str | Path, text: str, *, durable: bool = False) -> Path:
+    """Write ``text`` to ``path`` through a temporary name (parents made).
 
     ``durable`` also fsyncs the file and its folder, so a crash (SIGKILL, power loss) leaves
     the old file or the new one, never a torn one — what a crash-safe store needs.
@@ -61,7 +61,7 @@ def write_json_atomic(path: str | Path, data, *, indent: int = 2, durable: bool 
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "w") as fh:
-        fh.write(json.dumps(json_safe(data), indent=indent) + "\n")
+        fh.write(text)
         if durable:
             fh.flush()
             os.fsync(fh.fileno())
@@ -73,6 +73,11 @@ def write_json_atomic(path: str | Path, data, *, indent: int = 2, durable: bool 
         finally:
             os.close(dir_fd)
     return path
+
+
+def write_json_atomic(path: str | Path, data, *, indent: int = 2, durable: bool = False) -> Path:
+    """:func:`write_text_atomic` of ``data`` made :func:`json_safe`, as JSON."""
+    return write_text_atomic(path, json.dumps(json_safe(data), indent=indent) + "\n", durable=durable)
 
 
 @contextlib.contextmanager
