@@ -122,3 +122,23 @@ def sha256_file(path: str | Path) -> str | None:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def repo_relative(path: str | Path | None) -> str | None:
+    """``path`` as written in committed reports: relative to the checkout when inside it, else
+    ``<outside>/NAME`` — a report never carries the folder layout of the machine it ran on."""
+    if path is None:
+        return None
+    p = Path(path)
+    if not p.is_absolute():
+        return str(p)
+    try:
+        return str(p.resolve().relative_to(REPO_ROOT))
+    except ValueError:
+        return f"<outside>/{p.name}"
+
+
+def shown_path(path: str | Path) -> str:
+    """``path`` as a command prints it: relative to the checkout when inside it, else as given."""
+    rel = repo_relative(Path(path).resolve())
+    return rel if not rel.startswith("<outside>/") else str(path)

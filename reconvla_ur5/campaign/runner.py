@@ -81,11 +81,12 @@ def check_artifacts(spec: CampaignSpec) -> dict:
     base = base_config(spec.to_json())
     policy = load_policy(base)
     latent = int(policy.latent_dim)
-    threshold = None
+    threshold, cqr_model = None, None
     for cell in spec.cells:
         cfg = cell_config(base, cell, spec.k)
         cqr, smd, threshold_c = load_reliability(cfg)
         threshold = threshold if threshold_c is None else threshold_c
+        cqr_model = cqr_model or cqr
         check_parts(cfg, policy, cqr, smd)
     for name, folder in spec.scorers.items():
         for f in ("cqr.json", "cqr.safetensors"):
@@ -101,7 +102,8 @@ def check_artifacts(spec: CampaignSpec) -> dict:
     r = base.reliability
     return {"policy": {"kind": base.policy.kind, "checkpoint": str(ckpt),
                        "sha256": {w.name: sha256_file(w) for w in weights}},
-            "cqr": {"folder": str(r.cqr), "sha256": _artifact_sha256(r.cqr, "cqr")},
+            "cqr": {"folder": str(r.cqr), "sha256": _artifact_sha256(r.cqr, "cqr"),
+                    "nominal_coverage": None if cqr_model is None else 1.0 - float(cqr_model.alpha)},
             "smd": {"folder": str(r.smd), "sha256": _artifact_sha256(r.smd, "smd")},
             "scorers": {n: {"folder": str(f), "sha256": _artifact_sha256(f, "cqr")}
                         for n, f in spec.scorers.items()},
@@ -143,6 +145,55 @@ class _RecordingPolicy:
         self._policy.reset()
 
 
+class ExpertLabels:
+    """Closed-loop coverage labels: a decision observer that runs the scripted expert beside
+    the policy (privileged state, the same way ``calibration.closed_loop`` labels D_τ) and,
+    at every decision with an executed candidate and a CQR bound, records the candidate's
+    true error (the CQR model's own target, e.g. DIS) and whether the bound covers it.
+
+    The expert is stateful (its phases follow the scene), so it is asked at every decision,
+    scored or not. Tasks the expert cannot demonstrate get no labels."""
+
+    def __init__(self, env, task, cqr):
+        from reconvla_ur5.envs.expert import ScriptedExpert
+
+        self.env, self.cqr = env, cqr
+        usable = task.demonstrate and cqr is not None and cqr.variant != "piw"
+        self.expert = ScriptedExpert(task) if usable else None
+        self.started = False
+        self.bounds: list[float] = []
+        self.errors: list[float] = []
+        self.problem: str | None = None if usable else ("task not demonstrable" if not task.demonstrate
+                                                        else "no scalar CQR bound")
+
+    def __call__(self, view) -> None:
+        from reconvla_ur5.conventions import action_from_target
+
+        if self.expert is None:
+            return
+        state = self.env.privileged_state()
+        try:
+            if not self.started:
+                self.expert.reset(state)
+                self.started = True
+            target, grip = self.expert.act(state)
+        except (ValueError, ArithmeticError, KeyError) as err:  # labels stop; the trial goes on
+            self.expert, self.problem = None, f"expert failed: {type(err).__name__}: {err}"
+            return
+        if view.index is None or view.bounds is None:
+            return  # mean mode executes no candidate; a hold scores nothing
+        a_gt = action_from_target(view.tcp_pose_base, target, grip)
+        a_hat = view.actions[view.index, 0]
+        self.errors.append(float(self.cqr.target(a_hat[None], a_gt[None])[0]))
+        self.bounds.append(float(view.bounds[view.index]))
+
+    def summary(self) -> dict:
+        """Per-episode sums (what the clustered coverage interval needs) and the problem, if any."""
+        b, e = self.bounds, self.errors
+        return {"decisions": len(b), "covered": int(sum(x <= y for x, y in zip(e, b))),
+                "bound_sum": float(sum(b)), "error_sum": float(sum(e)), "problem": self.problem}
+
+
 _WORKER: _Worker | None = None
 
 
@@ -153,14 +204,21 @@ def _init_worker(spec_json: dict) -> None:
     _WORKER = _Worker(spec_json)
 
 
-def _episode_scores(folder: Path, result_scores: dict, variant_steps: dict[str, list[float]]) -> dict:
+def _episode_scores(folder: Path, result_scores: dict, variant_steps: dict[str, list[float]],
+                    baseline_dims: str = "pose") -> dict:
     """Per-episode scores ``{name: {max, mean, final}}``: the loop's (``smd``, ``cqr_chosen``,
     ``cqr_min``), the action-instability baselines over the executed actions (``A-PI``,
-    ``A-VI``, ``A-AI``, window 8) and each extra CQR scorer on the executed candidate."""
+    ``A-VI``, ``A-AI``, window 8; over the 6 pose components unless ``baseline_dims`` is
+    ``"all"``: the 0 / 1 grip command would swamp the pose deltas, and DIS leaves it out too)
+    and each extra CQR scorer on the executed candidate."""
     import numpy as np
 
     from reconvla_ur5.control.records import aggregate
-    from reconvla_ur5.reliability.baselines import MIN_ACTIONS, action_instability_series
+    from reconvla_ur5.conventions import POSE_DIMS
+    from reconvla_ur5.reliability.baselines import (
+        MIN_ACTIONS,
+        action_instability_series,
+    )
 
     scores = dict(result_scores)
     actions = []
@@ -170,7 +228,8 @@ def _episode_scores(folder: Path, result_scores: dict, variant_steps: dict[str, 
             if rec.get("action") is not None and rec.get("command") is not None:
                 actions.append(rec["action"])
     if len(actions) >= MIN_ACTIONS:
-        series = action_instability_series(np.asarray(actions, dtype=float), window=8)
+        series = action_instability_series(np.asarray(actions, dtype=float), window=8,
+                                           dims=None if baseline_dims == "all" else slice(0, POSE_DIMS))
         for j, name in enumerate(("A-PI", "A-VI", "A-AI")):
             scores[name] = aggregate(series[:, j].tolist())
     else:
@@ -188,10 +247,10 @@ def run_trial(job: dict, operator=None) -> tuple[dict, str]:
     from reconvla_ur5.control.episode import run_twin_episode
     from reconvla_ur5.control.operator import OperatorChannel, TrialPlace
     from reconvla_ur5.control.records import EVENT_SMD_HALT
-    from reconvla_ur5.files import write_json_atomic
-    from reconvla_ur5.reliability.cqr import features
     from reconvla_ur5.envs.task_env import TaskEnv
     from reconvla_ur5.envs.tasks import load_task
+    from reconvla_ur5.files import write_json_atomic
+    from reconvla_ur5.reliability.cqr import features
 
     w = _WORKER
     store = CampaignStore(job["root"])
@@ -218,11 +277,12 @@ def run_trial(job: dict, operator=None) -> tuple[dict, str]:
             variant_steps[n].append(float(model.score(x, nonfinite="nan")[0]))
 
     env = TaskEnv(cfg)
+    labels = ExpertLabels(env, task, cqr)
     try:
         result = run_twin_episode(cfg, env, (policy, cqr, smd, threshold), task, cell.condition, job["seed"],
                                   staged, max_steps=job["max_steps"], operator=operator,
                                   trial=TrialPlace(index=job["index"], total=job["trials"], name=name),
-                                  decision_observers=(score_variants,) if w.scorers else ())
+                                  decision_observers=(labels,) + ((score_variants,) if w.scorers else ()))
     finally:
         env.close()
     halt_zone = None
@@ -234,11 +294,13 @@ def run_trial(job: dict, operator=None) -> tuple[dict, str]:
                 zones[rec["zone"]] = zones.get(rec["zone"], 0) + 1
             if rec.get("event") == EVENT_SMD_HALT and halt_zone is None:
                 halt_zone = rec.get("zone") or "unknown"
-    scores = _episode_scores(staged, result.scores, variant_steps)
-    write_json_atomic(staged / SCORES_JSON, {"aggregated": scores, "per_decision": variant_steps})
+    scores = _episode_scores(staged, result.scores, variant_steps, w.spec_json.get("baseline_dims", "pose"))
+    write_json_atomic(staged / SCORES_JSON, {"aggregated": scores, "per_decision": variant_steps,
+                                             "coverage": {"bound": labels.bounds, "error": labels.errors}})
     row = result.to_json()
     row.update(scores=scores, campaign=job["campaign"], cell=cell.id, cell_axes=cell.as_dict(), trial=job["index"],
                attempt=job["attempt"], k=cfg.reliability.k, smd_threshold=threshold, halt_zone=halt_zone,
+               coverage=labels.summary(),
                zone_steps=zones, wall_s=time.monotonic() - t0, max_steps=job["max_steps"] or task.max_steps)
     return row, str(staged)
 
@@ -265,7 +327,7 @@ def plan(spec: CampaignSpec, store: CampaignStore, resume: bool) -> tuple[list[d
                 attempt = int(markers[name].get("attempt", 1)) + 1
             store.discard_partial(cell.id, i)
             jobs.append({"root": str(store.root), "token": token, "campaign": spec.name, "cell": cell.as_dict(),
-                         "index": i, "seed": trial_seed(spec.seed, cell.id, i), "attempt": attempt,
+                         "index": i, "seed": trial_seed(spec.seed, cell, i), "attempt": attempt,
                          "k": spec.k, "max_steps": spec.max_steps, "trials": spec.trials})
     return jobs, interrupted
 
@@ -275,7 +337,8 @@ def _check_resumable(spec: CampaignSpec, meta: dict, root: Path) -> None:
     change: seeds do not depend on it)."""
     stored, now = meta.get("spec", {}), spec.to_json()
     same = [c["id"] for c in stored.get("cells", [])] == [c.id for c in spec.cells] and all(
-        stored.get(k) == now[k] for k in ("seed", "k", "max_steps", "overrides", "scorers", "config"))
+        stored.get(k, d) == now[k] for k, d in (("seed", None), ("k", None), ("max_steps", None), ("overrides", None),
+                                                 ("scorers", None), ("config", None), ("baseline_dims", "all")))
     if not same:
         raise ValueError(f"{root / 'campaign.json'}: holds campaign {meta.get('name')!r} with other cells, "
                          f"seed or settings than {spec.source}; resume it with its own spec or choose another --out")

@@ -12,7 +12,13 @@ A campaign is a grid of *cells* (task × condition × mode × SMD gate × safety
     k = 10                               # candidates per decision (default: the config's)
     max_steps = 150                      # optional: actions per trial (default: the task's)
     tables = ["success"]                 # optional: report tables (default: by experiment)
-    aggregation = "max"                  # optional: per-episode score aggregation of the metrics
+    aggregations = ["max", "final"]      # optional: the per-episode score aggregations the
+                                         # metrics are decided on, declared before the run (the
+                                         # others are reported as labelled extras)
+    baseline_dims = "pose"               # optional: A-PI / A-VI / A-AI over the 6 pose dims
+                                         # ("pose", as DIS leaves the gripper out) or all 7 ("all")
+    holdout = "uncertainty"              # optional: the campaign (name) whose trials judge this
+                                         # one's chosen threshold out of sample
 
     [grid]                               # every combination is one cell; a missing axis takes
     task = ["wipes_near_red_cup"]        # its default (condition "standard", mode = config's,
@@ -27,8 +33,11 @@ A campaign is a grid of *cells* (task × condition × mode × SMD gate × safety
     [overrides.loop]                     # optional: keys of the loop configuration changed for
     decision_timeout_s = 60.0            # this campaign ([section] key = value, as in the config)
 
-Trial seeds are a pure function of (campaign seed, cell id, trial index) (:func:`trial_seed`),
-so a resumed or re-run trial repeats exactly, and adding trials to a cell keeps the old ones.
+Trial seeds are a pure function of (campaign seed, task, condition, trial index)
+(:func:`trial_seed`): trial i of every mode, gate and safety setting of one task × condition
+runs the same scene and draws the same noise stream (the loop seeds its generators from the
+trial seed), so the cells compare **paired**; a resumed or re-run trial repeats exactly, and
+adding trials to a cell keeps the old ones.
 """
 
 from __future__ import annotations
@@ -45,14 +54,16 @@ from reconvla_ur5.reliability.selection import MODES
 from reconvla_ur5.robot.safety import MODES as SAFETY_MODES
 
 EXPERIMENTS = ("selection", "uncertainty", "threshold", "shift", "edge")
-TABLES = ("success", "metrics", "threshold", "shift", "edge")
-DEFAULT_TABLES = {"selection": ("success",), "uncertainty": ("success", "metrics"),
-                  "threshold": ("success", "threshold"), "shift": ("success", "shift"),
+TABLES = ("success", "metrics", "threshold", "shift", "coverage", "edge")
+DEFAULT_TABLES = {"selection": ("success", "coverage"), "uncertainty": ("success", "metrics", "coverage"),
+                  "threshold": ("success", "threshold"), "shift": ("success", "shift", "coverage"),
                   "edge": ("success", "edge")}
 AXES = ("task", "condition", "mode", "smd_gate", "safety")
 
 _KEYS = {"name", "experiment", "description", "seed", "trials", "config", "k", "max_steps", "tables",
-         "aggregation", "grid", "scorers", "overrides"}
+         "aggregations", "baseline_dims", "holdout", "grid", "scorers", "overrides"}
+BASELINE_DIMS = ("pose", "all")
+DEFAULT_AGGREGATIONS = ("max", "final")  # the spec's rule (max) and the paper's real-robot rule (final)
 OVERRIDABLE = ("servo", "safety", "loop")  # reliability / robot / policy come from the grid and the config
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 
@@ -94,7 +105,9 @@ class CampaignSpec:
     k: int | None = None
     max_steps: int | None = None
     tables: tuple[str, ...] = ()
-    aggregation: str = "max"
+    aggregations: tuple[str, ...] = DEFAULT_AGGREGATIONS
+    baseline_dims: str = "pose"
+    holdout: str | None = None
     scorers: dict[str, Path] = field(default_factory=dict)
     overrides: dict[str, dict] = field(default_factory=dict)
 
@@ -107,14 +120,17 @@ class CampaignSpec:
     def to_json(self) -> dict:
         return {"name": self.name, "experiment": self.experiment, "description": self.description,
                 "seed": self.seed, "trials": self.trials, "config": str(self.config), "k": self.k,
-                "max_steps": self.max_steps, "tables": list(self.tables), "aggregation": self.aggregation,
+                "max_steps": self.max_steps, "tables": list(self.tables),
+                "aggregations": list(self.aggregations), "baseline_dims": self.baseline_dims,
+                "holdout": self.holdout,
                 "scorers": {k: str(v) for k, v in self.scorers.items()}, "overrides": self.overrides,
                 "cells": [c.as_dict() | {"id": c.id} for c in self.cells], "source": self.source}
 
 
-def trial_seed(campaign_seed: int, cell_id: str, index: int) -> int:
-    """The episode seed of trial ``index`` of cell ``cell_id``: sha256 of the three, 31 bits."""
-    digest = hashlib.sha256(f"{int(campaign_seed)}/{cell_id}/{int(index)}".encode()).digest()
+def trial_seed(campaign_seed: int, cell: Cell, index: int) -> int:
+    """The episode seed of trial ``index`` of ``cell``: sha256 of "seed/task/condition/index",
+    31 bits. Mode, gate and safety setting are left out on purpose: they pair."""
+    digest = hashlib.sha256(f"{int(campaign_seed)}/{cell.task}/{cell.condition}/{int(index)}".encode()).digest()
     return int.from_bytes(digest[:4], "big") & 0x7FFFFFFF
 
 
@@ -174,9 +190,17 @@ def load_spec(path: str | Path) -> CampaignSpec:
     tables = data.get("tables", list(DEFAULT_TABLES[experiment]))
     if not isinstance(tables, list) or any(t not in TABLES for t in tables):
         raise ValueError(f"{where}: tables: expected a list of {TABLES}, got {tables!r}")
-    aggregation = data.get("aggregation", "max")
-    if aggregation not in AGGREGATIONS:
-        raise ValueError(f"{where}: aggregation: expected one of {AGGREGATIONS}, got {aggregation!r}")
+    aggregations = data.get("aggregations", list(DEFAULT_AGGREGATIONS))
+    if (not isinstance(aggregations, list) or not aggregations or any(a not in AGGREGATIONS for a in aggregations)
+            or len(set(aggregations)) != len(aggregations)):
+        raise ValueError(f"{where}: aggregations: expected a non-empty list of distinct {AGGREGATIONS}, "
+                         f"got {aggregations!r}")
+    holdout = data.get("holdout")
+    if holdout is not None and (not isinstance(holdout, str) or not _NAME.match(holdout) or holdout == name):
+        raise ValueError(f"{where}: holdout: expected the name of another campaign, got {holdout!r}")
+    baseline_dims = data.get("baseline_dims", "pose")
+    if baseline_dims not in BASELINE_DIMS:
+        raise ValueError(f"{where}: baseline_dims: expected one of {BASELINE_DIMS}, got {baseline_dims!r}")
     description = data.get("description", "")
     if not isinstance(description, str):
         raise ValueError(f"{where}: description: expected a string")
@@ -217,5 +241,6 @@ def load_spec(path: str | Path) -> CampaignSpec:
         raise ValueError(f"{where}: [overrides] {bad}: expected some of {list(OVERRIDABLE)}")
     return CampaignSpec(name=name, experiment=experiment, seed=seed, trials=trials, config=config_path,
                         cells=cells, source=str(path.resolve()), description=description, k=k,
-                        max_steps=max_steps, tables=tuple(tables), aggregation=aggregation, scorers=scorers,
+                        max_steps=max_steps, tables=tuple(tables), aggregations=tuple(aggregations),
+                        baseline_dims=baseline_dims, holdout=holdout, scorers=scorers,
                         overrides=overrides)

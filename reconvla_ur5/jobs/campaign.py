@@ -4,6 +4,7 @@
 ::
 
     reconvla-ur5 campaign --spec campaigns/action_selection.toml --out out/selection --workers 2
+    reconvla-ur5 campaign --all --out data/campaigns --workers 2     # the five, reports, docs/results.md
 """
 
 from __future__ import annotations
@@ -12,14 +13,29 @@ import argparse
 import sys
 from pathlib import Path
 
+from reconvla_ur5.campaign.claims import CLAIMS_TOML, load_suite
 from reconvla_ur5.campaign.runner import BACKENDS, describe, run_campaign
 from reconvla_ur5.campaign.spec import load_spec
+from reconvla_ur5.campaign.suite import run_suite
+from reconvla_ur5.files import REPO_ROOT
+
+RESULTS_DIR, RESULTS_DOC = REPO_ROOT / "docs" / "results", REPO_ROOT / "docs" / "results.md"
 
 
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="reconvla-ur5 campaign", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--spec", type=Path, required=True, help="campaign spec (TOML; campaigns/*.toml)")
-    parser.add_argument("--out", type=Path, required=True, help="campaign folder")
+    what = parser.add_mutually_exclusive_group(required=True)
+    what.add_argument("--spec", type=Path, help="campaign spec (TOML; campaigns/*.toml)")
+    what.add_argument("--all", action="store_true", help="every campaign of --claims, then their reports into "
+                                                         "--results and the generated blocks of --doc")
+    parser.add_argument("--out", type=Path, required=True, help="campaign folder (with --all: one per campaign in it)")
+    parser.add_argument("--claims", type=Path, default=CLAIMS_TOML, help="with --all: the campaigns and claims "
+                                                                          "(default campaigns/claims.toml)")
+    parser.add_argument("--results", type=Path, default=RESULTS_DIR, help="with --all: where the reports and "
+                                                                           "per-trial data go (default docs/results)")
+    parser.add_argument("--doc", type=Path, default=RESULTS_DOC, help="with --all: the results document whose "
+                                                                       "generated blocks are rebuilt (default "
+                                                                       "docs/results.md)")
     parser.add_argument("--resume", action="store_true", help="continue the campaign in --out")
     parser.add_argument("--workers", type=int, help="trials in parallel: processes (local, default 1) or actors "
                                                        "(ray, default one per cluster CPU)")
@@ -42,12 +58,19 @@ def main(argv: list[str]) -> int:
             check_panel_arguments(args)  # a bad bind is refused before anything loads or binds
             if args.backend != "local":
                 raise ValueError("--panel watches one trial at a time on this machine: use it without --backend ray")
+        workers = args.workers if args.workers is not None or args.backend == "ray" else 1
+        if args.all:
+            if args.panel:
+                raise ValueError("--panel watches one campaign: use it with --spec")
+            run_suite(load_suite(args.claims), args.out, args.results, args.doc, resume=args.resume, workers=workers,
+                      trials=args.trials_per_cell, progress=not args.quiet, backend=args.backend,
+                      address=args.address)
+            return 0
         spec = load_spec(args.spec)
         if args.trials_per_cell is not None:
             spec = spec.with_trials(args.trials_per_cell)
         if args.panel:
             return serve_campaign(args, spec, run_campaign, describe)
-        workers = args.workers if args.workers is not None or args.backend == "ray" else 1
         if args.backend == "ray":
             try:
                 import ray  # noqa: F401

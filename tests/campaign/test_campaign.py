@@ -13,7 +13,7 @@ import pytest
 
 from reconvla_ur5 import cli
 from reconvla_ur5.calibration.smd import read_campaign
-from reconvla_ur5.campaign.spec import load_spec, trial_seed
+from reconvla_ur5.campaign.spec import Cell, load_spec, trial_seed
 from reconvla_ur5.campaign.store import CampaignStore
 
 REPO = Path(__file__).resolve().parents[2]
@@ -34,7 +34,7 @@ def test_two_trials_per_cell_end_to_end(cell, helpers, tmp_path, capsys):
     cells = {c.id for c in load_spec(spec).cells}
     assert {(r["cell"], r["trial"]) for r in rows} == {(c, i) for c in cells for i in (0, 1)}
     for r in rows:
-        assert r["seed"] == trial_seed(7, r["cell"], r["trial"]) and r["attempt"] == 1
+        assert r["seed"] == trial_seed(7, Cell(**r["cell_axes"]), r["trial"]) and r["attempt"] == 1
         assert r["steps"] == 3 and r["k"] == 3 and r["success"] is False
         folder = out / r["episode_dir"]
         assert len((folder / "steps.jsonl").read_text().splitlines()) == 3
@@ -43,6 +43,17 @@ def test_two_trials_per_cell_end_to_end(cell, helpers, tmp_path, capsys):
         # The variant scores the executed candidate: one value per decision.
         per = json.loads((folder / "scores.json").read_text())["per_decision"]["cqr_cos"]
         assert len(per) == 3 and r["scores"]["cqr_cos"]["max"] == pytest.approx(max(per))
+        # Closed-loop coverage labels: the expert's label beside the executed candidate's bound (the loop's
+        # own record of that bound in steps.jsonl), one per decision.
+        cov = json.loads((folder / "scores.json").read_text())["coverage"]
+        steps = [json.loads(line) for line in (folder / "steps.jsonl").read_text().splitlines()]
+        assert cov["bound"] == [st["cqr_bounds"][st["chosen_index"]] for st in steps]
+        assert all(np.isfinite(cov["error"])) and min(cov["error"]) >= 0
+        assert r["coverage"]["decisions"] == 3 and r["coverage"]["problem"] is None
+        assert r["coverage"]["covered"] == sum(e <= b for e, b in zip(cov["error"], cov["bound"]))
+    # Paired: trial i of every mode runs the same scene and noise seed, and different trials do not.
+    by_trial = {i: {r["seed"] for r in rows if r["trial"] == i} for i in (0, 1)}
+    assert all(len(v) == 1 for v in by_trial.values()) and by_trial[0] != by_trial[1]
     cqr_rows = [r for r in rows if r["mode"] == "cqr"]
     assert all(r["scores"]["cqr_chosen"]["max"] is not None for r in cqr_rows)
     # summary.json is run --out's layout: the SMD calibration reads a campaign like a run.
@@ -67,7 +78,7 @@ def test_workers_run_trials_in_processes(cell, helpers, tmp_path):
     out = tmp_path / "out"
     assert cli.main(["campaign", "--spec", str(spec), "--out", str(out), "--workers", "2", "--quiet"]) == 0
     rows = _rows(out)
-    assert len(rows) == 4 and len({r["seed"] for r in rows}) == 4
+    assert len(rows) == 4 and len({r["seed"] for r in rows}) == 2  # paired: one seed per trial index
     # Same seeds as one worker gives: a trial is a function of its seed.
     out1 = tmp_path / "out1"
     assert cli.main(["campaign", "--spec", str(spec), "--out", str(out1), "--quiet"]) == 0
@@ -122,7 +133,7 @@ def test_sigkill_mid_trial_then_resume(cell, helpers, tmp_path):
     cell_id = load_spec(spec).cells[0].id
     assert sorted(keys) == [(cell_id, i) for i in range(3)]  # every trial, none twice
     again = next(r for r in rows if r["trial"] == marker["index"])
-    assert again["seed"] == marker["seed"] == trial_seed(7, cell_id, marker["index"]) and again["attempt"] == 2
+    assert again["seed"] == marker["seed"] == trial_seed(7, load_spec(spec).cells[0], marker["index"]) and again["attempt"] == 2
     assert all(r["attempt"] == 1 for r in rows if r["trial"] != marker["index"])
     # ... and gone after the resume; one episode folder per trial, each complete.
     assert not (out / "staging").exists() and not list((out / "running").glob("*"))
@@ -169,13 +180,19 @@ def test_wrong_width_artifact_is_named_and_nothing_written(helpers, tmp_path, ca
     assert not out.exists()
 
 
-def test_trial_seeds_are_deterministic_and_distinct():
-    seeds = {trial_seed(0, c, i) for c in ("a", "b") for i in range(500)}
+def test_trial_seeds_pair_modes_and_separate_scenes():
+    scenes = [Cell(t, c) for t in ("a", "b") for c in ("standard", "lighting")]
+    seeds = {trial_seed(0, c, i) for c in scenes for i in range(250)}
     assert len(seeds) == 1000 and all(0 <= s < 2**31 for s in seeds)
-    assert trial_seed(0, "a", 3) == trial_seed(0, "a", 3) != trial_seed(1, "a", 3)
+    a = Cell("a", "standard", "default", False, "enforce")
+    assert trial_seed(0, a, 3) == trial_seed(0, a, 3) != trial_seed(1, a, 3)
+    # mode, gate and safety setting do not change the seed: those cells are compared paired
+    for other in (Cell("a", "standard", "cqr", True, "observe"), Cell("a", "standard")):
+        assert trial_seed(0, other, 3) == trial_seed(0, a, 3)
 
 
-@pytest.mark.parametrize("path", sorted((REPO / "campaigns").glob("*.toml")), ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", sorted(p for p in (REPO / "campaigns").glob("*.toml") if p.name != "claims.toml"),
+                         ids=lambda p: p.stem)
 def test_shipped_specs_parse(path):
     spec = load_spec(path)
     assert spec.cells and spec.trials >= 15 and spec.config.is_file()

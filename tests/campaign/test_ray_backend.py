@@ -19,7 +19,7 @@ import pytest
 from reconvla_ur5 import cli
 from reconvla_ur5.campaign import ray_backend, runner
 from reconvla_ur5.campaign.runner import run_campaign
-from reconvla_ur5.campaign.spec import load_spec, trial_seed
+from reconvla_ur5.campaign.spec import Cell, load_spec, trial_seed
 from reconvla_ur5.campaign.store import CampaignStore, trial_name
 
 REPO = Path(__file__).resolve().parents[2]
@@ -120,7 +120,7 @@ def test_ray_rows_equal_local_rows(cell, helpers, tmp_path):
     got = _by_trial(rows)
     assert len(got) == len(spec.cells) * spec.trials == 6 and set(got) == set(expected)
     for key, row in got.items():
-        assert row["seed"] == trial_seed(spec.seed, *key) and row["attempt"] == 1
+        assert row["seed"] == trial_seed(spec.seed, Cell(**row["cell_axes"]), key[1]) and row["attempt"] == 1
         assert row["worker"]["backend"] == "ray" and row["worker"]["node"]
         assert "worker" not in expected[key]
         assert _strip(row) == _strip(expected[key]), key
@@ -196,7 +196,7 @@ def test_killed_driver_resumes_and_killed_worker_is_retried(cell, helpers, tmp_p
     assert sorted(f"re-running interrupted trial {n}" for n in interrupted) == sorted(logs)
     for (cell_id, i), row in got.items():
         again = trial_name(cell_id, i) in interrupted
-        assert row["attempt"] == (2 if again else 1) and row["seed"] == trial_seed(spec.seed, cell_id, i)
+        assert row["attempt"] == (2 if again else 1) and row["seed"] == trial_seed(spec.seed, Cell(**row["cell_axes"]), i)
     meta = json.loads((out / "campaign.json").read_text())
     assert [r["backend"] for r in meta["runs"]] == ["ray", "ray"]
     assert sorted(meta["runs"][1]["interrupted"]) == sorted(interrupted)

@@ -8,7 +8,7 @@ import json
 
 import numpy as np
 import pytest
-from scipy.stats import binomtest, fisher_exact, spearmanr
+from scipy.stats import binomtest, spearmanr
 from sklearn.metrics import roc_auc_score
 
 from reconvla_ur5 import cli
@@ -48,14 +48,18 @@ def _csv(path):
 def test_report_tables_and_plots(campaign, capsys):
     assert cli.main(["report", str(campaign)]) == 0
     rep = campaign / "report"
-    assert str(rep / "report.md") in capsys.readouterr().out
-    for f in ("report.md", "success.csv", "metrics.csv", "threshold.csv", "shift.csv", "edge.csv",
-              "success_bars.png", "score_distributions.png", "smd_traces.png", "j_curve.png"):
+    assert "report.md" in capsys.readouterr().out
+    for f in ("report.md", "success.csv", "metrics.csv", "threshold.csv", "shift.csv", "edge.csv", "trials.jsonl",
+              "campaign.json", "success_bars.png", "score_distributions.png", "smd_traces.png", "j_curve.png"):
         assert (rep / f).is_file() and (rep / f).stat().st_size > 0, f
     rows = CampaignStore(campaign).rows()
     md = (rep / "report.md").read_text()
     assert "Cliff's delta" in md and "pooled SD" in md and "failure as the positive class" in md
     assert "campaign seed 7" in md and "sha256" in md and "per cell 4–4" in md
+    assert "(paired)" in md and "6 pose deltas" in md
+    # The shipped per-trial data hold no path of this machine.
+    for f in ("trials.jsonl", "campaign.json", "report.md"):
+        assert str(campaign.parent) not in (rep / f).read_text(), f
 
     # Success with Wilson intervals (scipy's) and the difference to default.
     succ = {(r["smd_gate"], r["mode"]): r for r in _csv(rep / "success.csv")}
@@ -67,24 +71,26 @@ def test_report_tables_and_plots(campaign, capsys):
         assert float(line["wilson_lo"]) == pytest.approx(ci.low) and float(line["wilson_hi"]) == pytest.approx(ci.high)
     base, cqr = succ[("no SMD gate", "default")], succ[("no SMD gate", "cqr")]
     assert float(cqr["diff_to_default"]) == pytest.approx(float(cqr["rate"]) - float(base["rate"]))
-    table = [[int(cqr["successes"]), int(cqr["n"]) - int(cqr["successes"])],
-             [int(base["successes"]), int(base["n"]) - int(base["successes"])]]
-    assert float(cqr["fisher_p_vs_default"]) == pytest.approx(fisher_exact(table).pvalue)
-    assert base["fisher_p_vs_default"] == ""
+    # Paired by trial: default's trials 1 and 3 were moved to the gate group, so 0 and 2 pair.
+    assert cqr["pairs"] == "2" and cqr["mode_only"] == "0" and cqr["default_only"] == "0"
+    assert float(cqr["paired_exact_p"]) == 1.0 and base["paired_exact_p"] == ""
 
-    # Metrics: halted trials left out; AUC (failure positive) and |rho| as scikit-learn / scipy give them.
+    # Metrics: halted trials left out; AUC (failure positive) and |rho| as scikit-learn / scipy give them,
+    # for the declared aggregations (max, final), mean as a labelled extra.
     lab = [r for r in rows if not r["halted_by_smd"]]
     ok = np.array([r["success"] for r in lab])
     all_metrics = _csv(rep / "metrics.csv")
-    assert {m["aggregation"] for m in all_metrics} == {"max", "mean", "final"}
+    assert {(m["aggregation"], m["declared"]) for m in all_metrics} == {("max", "yes"), ("final", "yes"),
+                                                                         ("mean", "extra")}
     metrics = {m["method"]: m for m in all_metrics if m["aggregation"] == "max"}
     for key, label in (("smd", "SMD"), ("cqr_cos", "CQR variant cqr_cos")):
         x = np.array([r["scores"][key]["max"] for r in lab])
         m = metrics[label]
         assert int(m["n_success"]) == ok.sum() and int(m["n_failure"]) == (~ok).sum()
         assert float(m["AUC_failure_positive"]) == pytest.approx(roc_auc_score(~ok, x))
-        assert float(m["AUC_lo"]) <= float(m["AUC_failure_positive"]) <= float(m["AUC_hi"])
         assert float(m["abs_spearman_rho"]) == pytest.approx(abs(spearmanr(x, ok).statistic))
+        for name in ("AUC_failure_positive", "A12", "d_cliff_magnitude"):
+            assert float(m[f"{name}_lo"]) <= float(m[name]) <= float(m[f"{name}_hi"]), name
         a12 = float(m["A12"])
         assert float(m["d_cliff_magnitude"]) == pytest.approx(2 * abs(a12 - 0.5))
         f, s = x[~ok], x[ok]
@@ -93,25 +99,34 @@ def test_report_tables_and_plots(campaign, capsys):
     # The random policy's episodes are short: A-PI etc. exist (>= 4 executed actions).
     assert "A-PI" in metrics and metrics["A-PI"]["AUC_failure_positive"] != ""
 
-    # Threshold: the Youden sweep over the campaign's own recorded step distances.
+    # Threshold: the Youden sweep over the campaign's own recorded step distances, in sample.
     traces = []
     for r in lab:
         with open(campaign / r["episode_dir"] / "steps.jsonl") as fh:
             traces.append(np.array([json.loads(line)["smd"] for line in fh], dtype=float))
     res = youden_threshold(np.array([t.max() for t in traces]), ~ok, np.concatenate(traces))
-    thr = {t["threshold"]: t for t in _csv(rep / "threshold.csv")}
-    assert float(thr["Youden t_s"]["t_s"]) == pytest.approx(res.threshold)
-    assert float(thr["Youden t_s"]["tau"]) == pytest.approx(res.tau)
-    kept = sum(bool(s) and t.max() <= res.threshold for s, t in zip(ok, traces))
-    assert int(thr["Youden t_s"]["successes_kept"]) == kept
-    assert int(thr["ungated (as run)"]["successes_kept"]) == ok.sum()
+    youden = next(t for t in _csv(rep / "threshold.csv") if t["threshold"].startswith("Youden t_s, in sample"))
+    assert float(youden["t_s"]) == pytest.approx(res.threshold, rel=1e-5)
+    flagged = np.array([t.max() > float(youden["t_s"]) for t in traces])
+    assert float(youden["TPR"]) == pytest.approx(flagged[~ok].mean())
+    assert float(youden["FPR"]) == pytest.approx(flagged[ok].mean())
+    assert float(youden["success_cost"]) == pytest.approx((flagged & ok).sum() / ok.size)
+    assert "no holdout campaign given" in md
 
     # Edge: protective stops and proactive halts per gate setting, the zone at the halt.
     edge = {e["setting"]: e for e in _csv(rep / "edge.csv")}
     assert edge["SMD gate"]["n"] == "2" and edge["SMD gate"]["protective_stops"] == "1"
     assert edge["SMD gate"]["proactive_smd_halts"] == "1" and edge["SMD gate"]["zone_at_halt"] == "warning: 1"
     assert edge["no SMD gate"]["protective_stops"] == "0" and edge["no SMD gate"]["n"] == "6"
-    assert float(edge["SMD gate"]["ps_fisher_p_vs_no_gate"]) == pytest.approx(fisher_exact([[1, 1], [0, 6]]).pvalue)
+
+    # The shipped folder alone rebuilds every table (in place), number for number.
+    before = {f: (rep / f).read_text() for f in ("success.csv", "metrics.csv", "threshold.csv", "edge.csv")}
+    assert cli.main(["report", str(rep)]) == 0
+    assert {f: (rep / f).read_text() for f in before} == before
+    # ... and a holdout (here the campaign itself) adds the out-of-sample rows with the same figures.
+    assert cli.main(["report", str(rep), "--holdout", str(rep), "--out", str(campaign / "r3")]) == 0
+    oos = [t for t in _csv(campaign / "r3" / "threshold.csv") if "out of sample" in t["threshold"]]
+    assert oos and float(oos[0]["TPR"]) == float(youden["TPR"]) and float(oos[0]["FPR"]) == float(youden["FPR"])
 
 
 def test_report_refuses_a_folder_that_is_no_campaign(tmp_path, capsys):
