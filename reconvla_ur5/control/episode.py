@@ -65,8 +65,13 @@ def run_episode(cfg, arm, cameras: dict, parts, task, condition: str, seed: int,
 def run_twin_episode(cfg, env, parts, task, condition: str, seed: int, folder: Path, *,
                      before_finish: Callable | None = None, **kwargs):
     """:func:`run_episode` on ``env`` (a ``TaskEnv``, reset here to the seed's scene), judged
-    by the task's predicate; a protective stop's cause, which RTDE does not report, is taken
-    from the twin into ``end_reason``."""
+    by the task's predicate over the whole trial (``tasks.evaluate``: contacts since the start,
+    the protective stop, released, at rest, the relation); the full predicate is also the
+    loop's ``done``, so an episode does not end while the object is held. A protective stop's
+    cause, which RTDE does not report, is taken from the twin into ``end_reason``; a failed
+    verdict appends the first rule that failed, e.g. ``max_steps (not released: ...)`` or
+    ``protective_stop [twin: ...] (collision: ...)``. ``env.last_outcome`` keeps the verdict
+    (``tasks.Outcome``, with its figures) for the caller."""
     from reconvla_ur5.camera.twin import twin_cameras
 
     env.reset(task, condition, seed, render=False)
@@ -75,9 +80,17 @@ def run_twin_episode(cfg, env, parts, task, condition: str, seed: int, folder: P
         cause = env.twin.controller.protective_stop_reason
         if result.protective_stop and cause:
             result.end_reason += f" [twin: {cause}]"
-        outcome = env.outcome()
+        stop = cause or ("reported by the controller" if result.protective_stop else "")
+        outcome = env.outcome(protective_stop=stop)
         result.success = bool(outcome.success)
-        result.end_reason += f" ({outcome.reason})" if result.end_reason == "max_steps" else ""
+        if not outcome.success:
+            if result.end_reason == "max_steps":
+                result.end_reason += f" ({outcome.reason})"
+            elif result.protective_stop:  # the stop is said already ("protective_stop", "robot_fault: ...")
+                rest = [f for f in outcome.failures if not f.startswith("protective stop")]
+                result.end_reason += f" ({rest[0]})" if rest else ""
+            elif result.end_reason == "success":  # the predicate held at the last step, not at the end
+                result.end_reason = f"success_lost ({outcome.reason})"
         if before_finish is not None:
             before_finish(result)
 

@@ -10,9 +10,9 @@ demonstration recorded here is exactly what the loop would command for the same 
 
     env = TaskEnv(load_config())
     obs = env.reset("wipes_near_red_cup", "standard", seed=0)
-    while not env.success():
+    while not env.success():            # the full predicate: relation, released, at rest, no collision...
         obs = env.step(action)          # 7-D action (conventions.py); env.sent
-    env.outcome()                       # tasks.Outcome
+    env.outcome()                       # tasks.Outcome: the first rule that failed, the figures
     env.close()
 
 The twin runs on its simulated clock: physics advances only while an action streams, so
@@ -32,7 +32,7 @@ from reconvla_ur5.envs import conditions as cond
 from reconvla_ur5.envs.expert import PrivilegedState
 from reconvla_ur5.envs.objects import object_spec
 from reconvla_ur5.twin.scene import SceneOptions
-from reconvla_ur5.envs.tasks import Outcome, Pose, Task, evaluate, load_task, sample_layout
+from reconvla_ur5.envs.tasks import Outcome, Pose, Task, TrialEvidence, evaluate, load_task, sample_layout
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,7 @@ class TaskEnv:
         self.twin = None
         self.arm: Arm | None = None
         self.task: Task | None = None
+        self.last_outcome: Outcome | None = None   # the latest verdict of outcome() (or success())
 
     # ------------------------------------------------------------------ episode set-up
     def reset(self, task: str | Task, condition: str, seed: int, render: bool = True,
@@ -87,6 +88,7 @@ class TaskEnv:
         self.step_index = 0
         self.sent: Sent | None = None
         self.initial_poses = self.object_poses()
+        self.last_outcome = None
         return self.observation(render)
 
     def close(self) -> None:
@@ -130,10 +132,25 @@ class TaskEnv:
         return self.observation(render)
 
     # ------------------------------------------------------------------ judging
-    def outcome(self) -> Outcome:
-        """The task's verdict on the current poses (``tasks.evaluate``)."""
-        return evaluate(self.task, self.initial_poses, self.object_poses())
+    def evidence(self, protective_stop: str | None = None) -> TrialEvidence:
+        """What the twin saw since the reset: its contact log, what the robot touches now, the
+        objects' speeds, the gripper's opening and the protective stop's cause (``protective_stop``
+        overrides it; the twin's controller keeps the last cause until the next reset)."""
+        tw = self.twin
+        stop = tw.controller.protective_stop_reason if protective_stop is None else protective_stop
+        return TrialEvidence(protective_stop=stop, robot_contacts=tw.robot_contacts(),
+                             touching_now=tw.robot_touching(),
+                             speeds={n: tw.object_speed(n) for n in tw.object_names},
+                             grip_opening_m=tw.controller.grip_opening_m())
+
+    def outcome(self, protective_stop: str | None = None) -> Outcome:
+        """The task's verdict on the trial so far (``tasks.evaluate`` on the current poses and
+        :meth:`evidence`): success only when every rule holds."""
+        self.last_outcome = evaluate(self.task, self.initial_poses, self.object_poses(),
+                                     self.evidence(protective_stop))
+        return self.last_outcome
 
     def success(self) -> bool:
-        """The predicate alone; a control loop's ``done`` callback."""
+        """The full predicate alone; a control loop's ``done`` callback (false while the object
+        is still held, moving, or after a collision or protective stop)."""
         return self.outcome().success

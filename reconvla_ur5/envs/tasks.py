@@ -8,12 +8,31 @@ A task names a *moved* object, its *references* and a *relation*:
 - ``between``: it ends on the centre line of the two references, within
   ``between_max_offset_m`` of the line and inside ``between_fraction`` of the way along it.
 
-Every relation also asks that the scene is intact: the moved object stands upright
-(tilt ≤ ``upright_max_tilt_deg``) at rest on the table, and no object (distractors
-included) is tipped (tilt > ``knocked_max_tilt_deg``) or fell off the table. The paper
-defines success as "reaching the target spatial relation without collisions, tipping, or
-unsafe joint excursions"; the joint excursions are the control loop's to judge (protective
-stop), the rest is here, as pure functions of object poses.
+The paper counts a trial a success when it reaches the target relation "without collisions,
+tipping, or unsafe joint excursions". :func:`evaluate` checks these rules in this order and
+says the first that fails (``Outcome.reason``; ``Outcome.failures`` lists them all):
+
+1. ``protective stop``: none during the trial (the twin's controller stops on joint limits,
+   the safety boundary, contact force, singularities: the unsafe excursions);
+2. ``collision``: the robot (an arm link or the gripper) touched the table, the floor or an
+   object other than the moved one with a peak normal force ≥ ``collision_min_force_n``
+   (the expert's fingertip grazing a cube: ≤ 1.5 N; a fingertip set down on the table or
+   pushing a cube: ≥ 4 N);
+3. scene intact: no object (distractors included) tipped (tilt > ``knocked_max_tilt_deg``)
+   or fell off the table (``fallen_drop_m`` below its start);
+4. ``displaced``: no object but the moved one pushed more than ``disturbed_max_m`` on the
+   table plane;
+5. the moved object upright (tilt ≤ ``upright_max_tilt_deg``);
+6. ``not released``: the robot no longer presses on the moved object (normal force ≤
+   ``released_max_force_n``; a gripper closed on it presses with ~100 N);
+7. ``not at rest``: the moved object moves slower than ``rest_max_speed_mps`` and
+   ``rest_max_angular_speed_radps``;
+8. on the table: its centre within ``rest_tolerance_m`` of its start height;
+9. the relation.
+
+Rules 1, 2, 6 and 7 need what the simulator saw (:class:`TrialEvidence`: the twin's contact
+log, what the robot touches now, object speeds, the protective stop); without evidence
+:func:`evaluate` judges the poses alone (rules 3–5, 8, 9). Everything here is a pure function.
 
 Poses are ``(pos (3,), quat_wxyz (4,))`` in the robot base frame, metres; layouts (what a
 task samples) are ``{name: (x_m, y_m, yaw_rad)}`` of upright objects on the table.
@@ -24,6 +43,7 @@ from __future__ import annotations
 import functools
 import math
 import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,6 +91,12 @@ class SuccessParams:
     knocked_max_tilt_deg: float = 25.0
     rest_tolerance_m: float = 0.015   # the moved object's centre within this of its rest height
     fallen_drop_m: float = 0.05       # an object this far below its rest height left the table
+    # Thresholds measured on the scripted expert (docs/conventions.md, "Success"):
+    collision_min_force_n: float = 3.0         # robot on table / other object: a collision from here
+    disturbed_max_m: float = 0.01              # other objects pushed at most this on the table plane
+    released_max_force_n: float = 0.5          # robot's normal force on the moved object at the end
+    rest_max_speed_mps: float = 0.005          # the moved object at rest: linear speed below this
+    rest_max_angular_speed_radps: float = 0.05  # ... and angular speed below this
 
 
 @dataclass(frozen=True)
@@ -109,11 +135,32 @@ class Workspace:
 
 @dataclass(frozen=True)
 class Outcome:
-    """A success verdict, the first reason it failed (``""`` on success) and the figures behind it."""
+    """A success verdict, the first reason it failed (``""`` on success) and the figures behind
+    it; ``failures`` lists every failed rule's reason, in the rules' order."""
 
     success: bool
     reason: str
     metrics: dict[str, float]
+    failures: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class TrialEvidence:
+    """What the simulator saw during a trial, beyond the poses (``TaskEnv.outcome`` gathers it).
+
+    ``protective_stop``: the cause of a protective stop during the trial (``""``: none);
+    ``robot_contacts``: every non-robot body the robot touched since the start, by name
+    (``table``, ``floor``, objects) → ``(first_time_s, peak_force_n[, robot part])``;
+    ``touching_now``: what the robot touches at the end → normal force (N);
+    ``speeds``: object → ``(linear m/s, angular rad/s)`` at the end;
+    ``grip_opening_m``: the gripper's opening at the end (reported, not judged).
+    """
+
+    protective_stop: str = ""
+    robot_contacts: Mapping[str, tuple] = field(default_factory=dict)
+    touching_now: Mapping[str, float] = field(default_factory=dict)
+    speeds: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    grip_opening_m: float | None = None
 
 
 # ---------------------------------------------------------------- loading
@@ -216,7 +263,9 @@ def load_task(name: str) -> Task:
     else:
         kw["between_max_offset_m"] = _positive(f"{w}.between_max_offset_m", s.get("between_max_offset_m"))
         kw["between_fraction"] = _interval(f"{w}.between_fraction", s.get("between_fraction"), 0.0)
-    for key in ("upright_max_tilt_deg", "knocked_max_tilt_deg", "rest_tolerance_m", "fallen_drop_m"):
+    for key in ("upright_max_tilt_deg", "knocked_max_tilt_deg", "rest_tolerance_m", "fallen_drop_m",
+                "collision_min_force_n", "disturbed_max_m", "released_max_force_n", "rest_max_speed_mps",
+                "rest_max_angular_speed_radps"):
         if key in s:
             kw[key] = _positive(f"{w}.{key}", s[key])
     unknown = set(s) - set(SuccessParams.__dataclass_fields__)
@@ -311,50 +360,109 @@ def between(pos_moved, pos_a, pos_b, max_offset_m: float, fraction: tuple[float,
     return fraction[0] <= t <= fraction[1] and offset <= max_offset_m
 
 
-def evaluate(task: Task, initial: dict[str, Pose], final: dict[str, Pose]) -> Outcome:
-    """Judge ``final`` against ``task``; ``initial`` holds the poses at the episode's start.
+def relation_holds(task: Task, initial: dict[str, Pose], final: dict[str, Pose]) -> tuple[bool, str, dict]:
+    """Whether the task's relation holds in ``final`` (rule 9 alone): ``(ok, reason if not, figures)``."""
+    s = task.success
+    pos = final[task.moved][0]
+    ref = [final[r][0] for r in task.references]
+    if task.relation == "near":
+        d = planar_distance_m(pos, ref[0])
+        why = f"{task.moved} {d:.3f} m from {task.references[0]} (> {s.near_max_distance_m} m)"
+        return near(pos, ref[0], s.near_max_distance_m), why, {"distance_m": d}
+    if task.relation == "farther":
+        d0 = planar_distance_m(initial[task.moved][0], initial[task.references[0]][0])
+        d = planar_distance_m(pos, ref[0])
+        why = f"{task.moved} gained {d - d0:.3f} m from {task.references[0]} (< {s.farther_min_gain_m} m)"
+        return (farther(pos, ref[0], d0, s.farther_min_gain_m), why,
+                {"initial_distance_m": d0, "distance_m": d})
+    t, offset = between_coordinates(pos, ref[0], ref[1])
+    why = f"{task.moved} not between the references (fraction {t:.2f}, offset {offset:.3f} m)"
+    return (between(pos, ref[0], ref[1], s.between_max_offset_m, s.between_fraction), why,
+            {"between_fraction": t, "between_offset_m": offset})
+
+
+def collisions(task: Task, robot_contacts: Mapping[str, tuple], min_force_n: float) -> list[tuple[str, tuple]]:
+    """The robot's contacts that count as collisions: anything but the moved object touched
+    with a peak normal force ≥ ``min_force_n``, hardest first."""
+    hits = [(name, c) for name, c in robot_contacts.items() if name != task.moved and c[1] >= min_force_n]
+    return sorted(hits, key=lambda nc: -nc[1][1])
+
+
+def evaluate(task: Task, initial: dict[str, Pose], final: dict[str, Pose],
+             evidence: TrialEvidence | None = None) -> Outcome:
+    """Judge ``final`` against ``task`` by the rules of the module docstring; ``initial`` holds
+    the poses at the episode's start, ``evidence`` what the simulator saw (None: poses only).
 
     Every object in ``final`` (distractors too) must appear in ``initial``.
     """
     s = task.success
     metrics: dict[str, float] = {}
+    failures: list[str] = []
     for name in final:
         if name not in initial:
             raise ValueError(f"evaluate: object {name!r} has a final pose but no initial one")
-    # Scene intact: nothing tipped, nothing off the table.
+    moved = task.moved
+    ev = evidence
+    # 1, 2: protective stop, collision.
+    if ev is not None:
+        metrics["protective_stop"] = float(bool(ev.protective_stop))
+        if ev.protective_stop:
+            failures.append(f"protective stop: {ev.protective_stop}")
+        others = [c[1] for n, c in ev.robot_contacts.items() if n != moved]
+        metrics["collision_peak_force_n"] = max(others, default=0.0)
+        for name, c in ev.robot_contacts.items():
+            metrics[f"contact_peak_force_n.{name}"] = float(c[1])
+        hits = collisions(task, ev.robot_contacts, s.collision_min_force_n)
+        if hits:
+            name, c = hits[0]
+            part = f"{c[2]} " if len(c) > 2 else "robot "
+            more = f" (+{len(hits) - 1} more)" if len(hits) > 1 else ""
+            failures.append(f"collision: {part}touched {name} with {c[1]:.1f} N at t={c[0]:.2f} s "
+                            f"(>= {s.collision_min_force_n:g} N){more}")
+    # 3: scene intact.
     for name, (pos, quat) in final.items():
         tilt = tilt_deg(quat)
         metrics[f"tilt_deg.{name}"] = tilt
         if tilt > s.knocked_max_tilt_deg:
-            return Outcome(False, f"{name} knocked over (tilt {tilt:.0f} deg)", metrics)
-        if pos[2] < initial[name][0][2] - s.fallen_drop_m:
-            return Outcome(False, f"{name} fell off the table", metrics)
-    pos, quat = final[task.moved]
+            failures.append(f"{name} knocked over (tilt {tilt:.0f} deg)")
+        elif pos[2] < initial[name][0][2] - s.fallen_drop_m:
+            failures.append(f"{name} fell off the table")
+    # 4: nothing else pushed.
+    pushed = {n: planar_distance_m(final[n][0], initial[n][0]) for n in final if n != moved}
+    metrics["displaced_max_m"] = max(pushed.values(), default=0.0)
+    worst = max(pushed, key=pushed.get, default=None)
+    if worst is not None and pushed[worst] > s.disturbed_max_m:
+        failures.append(f"displaced: {worst} pushed {pushed[worst]:.3f} m (> {s.disturbed_max_m:g} m)")
+    # 5: upright.
+    pos, quat = final[moved]
     if tilt_deg(quat) > s.upright_max_tilt_deg:
-        return Outcome(False, f"{task.moved} not upright (tilt {tilt_deg(quat):.0f} deg)", metrics)
-    lift = abs(float(pos[2] - initial[task.moved][0][2]))
+        failures.append(f"{moved} not upright (tilt {tilt_deg(quat):.0f} deg)")
+    # 6, 7: released, at rest.
+    if ev is not None:
+        press = float(ev.touching_now.get(moved, 0.0))
+        metrics["moved_contact_force_n"] = press
+        if ev.grip_opening_m is not None:
+            metrics["grip_opening_m"] = float(ev.grip_opening_m)
+        if moved in ev.touching_now and press > s.released_max_force_n:
+            failures.append(f"not released: the robot presses on {moved} with {press:.1f} N "
+                            f"(> {s.released_max_force_n:g} N)")
+        if moved in ev.speeds:
+            v, w = ev.speeds[moved]
+            metrics.update(moved_speed_mps=float(v), moved_angular_speed_radps=float(w))
+            if v > s.rest_max_speed_mps or w > s.rest_max_angular_speed_radps:
+                failures.append(f"not at rest: {moved} moves at {v:.3f} m/s, {w:.3f} rad/s "
+                                f"(> {s.rest_max_speed_mps:g} m/s or {s.rest_max_angular_speed_radps:g} rad/s)")
+    # 8: on the table.
+    lift = abs(float(pos[2] - initial[moved][0][2]))
     metrics["moved_height_error_m"] = lift
     if lift > s.rest_tolerance_m:
-        return Outcome(False, f"{task.moved} not at rest on the table ({lift * 100:.1f} cm off)", metrics)
-    ref = [final[r][0] for r in task.references]
-    if task.relation == "near":
-        d = planar_distance_m(pos, ref[0])
-        metrics["distance_m"] = d
-        ok = near(pos, ref[0], s.near_max_distance_m)
-        return Outcome(ok, "" if ok else f"{task.moved} {d:.3f} m from {task.references[0]} "
-                       f"(> {s.near_max_distance_m} m)", metrics)
-    if task.relation == "farther":
-        d0 = planar_distance_m(initial[task.moved][0], initial[task.references[0]][0])
-        d = planar_distance_m(pos, ref[0])
-        metrics.update(initial_distance_m=d0, distance_m=d)
-        ok = farther(pos, ref[0], d0, s.farther_min_gain_m)
-        return Outcome(ok, "" if ok else f"{task.moved} gained {d - d0:.3f} m from {task.references[0]} "
-                       f"(< {s.farther_min_gain_m} m)", metrics)
-    t, offset = between_coordinates(pos, ref[0], ref[1])
-    metrics.update(between_fraction=t, between_offset_m=offset)
-    ok = between(pos, ref[0], ref[1], s.between_max_offset_m, s.between_fraction)
-    return Outcome(ok, "" if ok else f"{task.moved} not between the references (fraction {t:.2f}, "
-                   f"offset {offset:.3f} m)", metrics)
+        failures.append(f"{moved} not at rest on the table ({lift * 100:.1f} cm off)")
+    # 9: the relation.
+    ok, why, figures = relation_holds(task, initial, final)
+    metrics.update(figures)
+    if not ok:
+        failures.append(why)
+    return Outcome(not failures, failures[0] if failures else "", metrics, tuple(failures))
 
 
 # ---------------------------------------------------------------- where the moved object should go

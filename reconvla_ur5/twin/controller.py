@@ -503,6 +503,11 @@ class Controller:
                 self.part_of_body[b] = gripper_part
         self.n_parts = gripper_part + 1
         self.robot_geom = self.part_of_body[model.geom_bodyid] >= 0
+        # The contact log (``contact_log``): what a non-robot geom the robot touches is called —
+        # its body's name, or for the world's own geoms (table, floor) the geom's name.
+        self.part_names = (*scene.ARM_BODIES, "gripper")
+        self.touched_name = [(model.geom(g).name or "world") if model.geom_bodyid[g] == 0
+                             else model.body(model.geom_bodyid[g]).name for g in range(model.ngeom)]
         self.reset(np.asarray(C.HOME_Q_RAD))
 
     # --- state ---------------------------------------------------------------------------
@@ -519,6 +524,9 @@ class Controller:
         # Rows: the net force on each part, then the gripper's torque about the world origin.
         self.force_filtered = np.zeros((self.n_parts + 1, 3))
         self.clear_force_filter()
+        # Robot contacts since the reset: touched name → [first sim time (s), peak normal force
+        # (N, summed over that body's contact points in one physics step), robot part at the peak].
+        self.contact_log: dict[str, list] = {}
         self.watchdog_period_s = 0.0
         self.watchdog_last_kick_s = self.data.time
         self.estop_pressed = False
@@ -693,10 +701,17 @@ class Controller:
         frames = self.data.contact.frame[:ncon]
         points = self.data.contact.pos[:ncon]
         f6 = np.zeros(6)
+        normal: dict[str, list] = {}  # this step's contact log: touched name → [force, part, its force]
         for k, i in enumerate(touching):
             if parts[k, 0] == parts[k, 1]:
                 continue  # inside one part (the gripper's own pieces): no external force
             mujoco.mj_contactForce(self.model, self.data, int(i), f6)
+            if parts[k, 0] < 0 or parts[k, 1] < 0:  # a robot part on something else
+                other = 0 if parts[k, 0] < 0 else 1
+                entry = normal.setdefault(self.touched_name[geoms[i, other]], [0.0, -1, -1.0])
+                entry[0] += f6[0]
+                if f6[0] > entry[2]:
+                    entry[1:] = parts[k, 1 - other], f6[0]
             # The contact-frame force acts on geom2 (normal points from geom1 to geom2), its
             # reaction on geom1; a self-collision loads both parts.
             frame_t = frames[i].reshape(3, 3).T
@@ -708,6 +723,12 @@ class Controller:
                     out[part] += sign * f_world
                     if part == gripper:
                         out[-1] += sign * t_world
+        for name, (force, part, _) in normal.items():
+            logged = self.contact_log.get(name)
+            if logged is None:
+                self.contact_log[name] = [float(self.data.time), float(force), self.part_names[part]]
+            elif force > logged[1]:
+                logged[1:] = float(force), self.part_names[part]
         return out
 
     def motion_active(self) -> bool:

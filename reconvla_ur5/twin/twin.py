@@ -11,6 +11,9 @@
     twin.object_pose(name) -> (pos (3,), quat_wxyz (4,));  twin.set_object_pose(name, pos, quat_wxyz)
     twin.reset(q0=HOME_Q_RAD, object_poses={name: (pos, quat_wxyz)}, grip_opening_m=0.085)
     twin.object_names; twin.in_contact(body_a, body_b)   # e.g. ("cube", "gripper/finger_left")
+    twin.robot_contacts() -> {name: RobotContact(first_time_s, peak_force_n, part)}  # since the reset
+    twin.robot_touching() -> {name: normal_force_n}          # what the robot touches now
+    twin.object_speed(name) -> (linear m/s, angular rad/s)
     twin.sleep(dt_s); twin.wait_until(sim_time_s); twin.wait_for(predicate, timeout_s); twin.sim_time_s
     twin.press_emergency_stop(); twin.release_emergency_stop(); twin.close()
     twin.controller          # the Controller (state, ProtectiveStopLimits, stop_reason) — read, don't drive
@@ -29,7 +32,7 @@ from __future__ import annotations
 import os
 import threading
 import time
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Mapping, NamedTuple, Sequence
 
 import mujoco
 import numpy as np
@@ -41,6 +44,17 @@ from reconvla_ur5.twin import scene
 from reconvla_ur5.twin.controller import Controller, ProtectiveStopLimits
 
 CLOCKS = ("sim", "wall")
+
+
+class RobotContact(NamedTuple):
+    """What the robot (an arm link or the gripper) did to one touched body since the reset:
+    the sim time of the first contact (s), the peak normal force (N, summed over that body's
+    contact points in one physics step) and the robot part (``scene.ARM_BODIES`` or
+    ``"gripper"``) that pressed hardest at the peak."""
+
+    first_time_s: float
+    peak_force_n: float
+    part: str
 
 
 class Twin:
@@ -245,6 +259,35 @@ class Twin:
             bodies = self.model.geom_bodyid[self.data.contact.geom[:ncon]]
             return bool(np.any(((bodies[:, 0] == a) & (bodies[:, 1] == b))
                                | ((bodies[:, 0] == b) & (bodies[:, 1] == a))))
+
+    def robot_contacts(self) -> dict[str, RobotContact]:
+        """Every non-robot body the robot touched since the reset (``Controller.contact_log``,
+        updated every physics step), by name: an object's name, ``table`` or ``floor``."""
+        with self.lock:
+            return {name: RobotContact(*entry) for name, entry in self.controller.contact_log.items()}
+
+    def robot_touching(self) -> dict[str, float]:
+        """What the robot touches now: touched name → total normal force (N) at this instant."""
+        with self.lock:
+            ctl, ncon = self.controller, self.data.ncon
+            out: dict[str, float] = {}
+            if ncon == 0:
+                return out
+            geoms = self.data.contact.geom[:ncon]
+            is_robot = ctl.robot_geom[geoms]
+            f6 = np.zeros(6)
+            for i in np.flatnonzero(is_robot[:, 0] != is_robot[:, 1]):
+                mujoco.mj_contactForce(self.model, self.data, int(i), f6)
+                name = ctl.touched_name[geoms[i, 0] if is_robot[i, 1] else geoms[i, 1]]
+                out[name] = out.get(name, 0.0) + float(f6[0])
+            return out
+
+    def object_speed(self, name: str) -> tuple[float, float]:
+        """(linear speed m/s, angular speed rad/s) of an object, from its free joint's velocity."""
+        with self.lock:
+            dadr = self._free_joint(name).dofadr[0]
+            v = self.data.qvel[dadr:dadr + 6]
+            return float(np.linalg.norm(v[:3])), float(np.linalg.norm(v[3:]))
 
     # --- rendering -------------------------------------------------------------------------
     def render(self, camera: str = "scene") -> np.ndarray:
