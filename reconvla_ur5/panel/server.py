@@ -337,15 +337,18 @@ def twin_scene(scene: SceneView) -> tuple[p.TwinGeom, ...]:
     import mujoco
 
     m = scene.model
-    kinds = {mujoco.mjtGeom.mjGEOM_BOX: "box", mujoco.mjtGeom.mjGEOM_CYLINDER: "cylinder",
-             mujoco.mjtGeom.mjGEOM_SPHERE: "sphere"}
+    # Keyed by int: model.geom_type holds numpy ints, which never equal an mjtGeom key (a
+    # dict keyed by mjtGeom left the panel's 3D view without table and objects).
+    kinds = {int(mujoco.mjtGeom.mjGEOM_BOX): "box", int(mujoco.mjtGeom.mjGEOM_CYLINDER): "cylinder",
+             int(mujoco.mjtGeom.mjGEOM_SPHERE): "sphere"}
     bodies = {0: "table"} | {m.body(name).id: name for name in scene.object_names}
     geoms = []
     for g in range(m.ngeom):
         parent = bodies.get(int(m.geom_bodyid[g]))
-        if parent is None or (parent == "table" and m.geom(g).name != "table") or m.geom_type[g] not in kinds:
+        kind = kinds.get(int(m.geom_type[g]))
+        if parent is None or (parent == "table" and m.geom(g).name != "table") or kind is None:
             continue
-        geoms.append(p.TwinGeom(parent=parent, kind=kinds[m.geom_type[g]], size=tuple(map(float, m.geom_size[g])),
+        geoms.append(p.TwinGeom(parent=parent, kind=kind, size=tuple(map(float, m.geom_size[g])),
                                 rgb=tuple(int(255 * c) for c in m.geom_rgba[g][:3]),
                                 position=tuple(map(float, m.geom_pos[g])), wxyz=tuple(map(float, m.geom_quat[g]))))
     return tuple(geoms)

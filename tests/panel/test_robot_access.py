@@ -13,6 +13,7 @@ from reconvla_ur5.control.operator import Answer, LoopStatus, OperatorChannel, T
 from reconvla_ur5.envs.task_env import TaskEnv
 from reconvla_ur5.panel import protocol as p
 from reconvla_ur5.panel import server
+from reconvla_ur5.envs.objects import catalogue_entry
 from reconvla_ur5.panel.server import Panel, twin_scene
 from reconvla_ur5.robot import interface as ur
 
@@ -54,6 +55,13 @@ def test_snapshots_and_the_unlock_go_through_the_announced_arm_and_scene(env, tm
     assert snap.trial == {"index": 0, "total": 2, "name": "t0", "task": TASK, "condition": "standard", "mode": "cqr",
                           "k": 4, "seed": 0, "next_setup": "the twin lays out the next scene itself"}
     assert snap.twin == twin_scene(env.twin)
+    # The operator sees the scene the arm acts in: the table and every object, each with its shape.
+    parents = {g.parent for g in snap.twin}
+    assert parents == {"table", *env.twin.object_names}
+    table = next(g for g in snap.twin if g.parent == "table")
+    assert table.kind == "box" and min(table.size) > 0
+    for name in env.twin.object_names:  # each drawn as the catalogue's shape
+        assert {g.kind for g in snap.twin if g.parent == name} == {catalogue_entry(name).shape}
     assert set(snap.objects) == set(env.twin.object_names) and snap.twin_id == id(env.twin)
     assert panel._snapshot().twin is None  # the scene's geometry is sent once per twin
 
