@@ -38,9 +38,8 @@ def end_class(row: dict) -> str:
     """How an episode ended, in the categories of ``closed_loop.json``."""
     reason = row.get("end_reason") or ""
     stop = next((f"protective stop: {label}" for key, label in STOP_CAUSES if key in reason), "protective stop: other")
-    if row.get("success"):
-        # The relation held; a stop while the arm came to rest afterwards is still said.
-        return f"success, then {stop}" if row.get("protective_stop") else "success"
+    if row.get("success"):  # a protective stop fails a trial (docs/conventions.md, "Success")
+        return "success"
     if row.get("protective_stop"):
         return stop
     if reason.startswith("max_steps"):

@@ -87,18 +87,18 @@ def test_end_classes_and_the_summary():
          "end_reason": "robot_fault: ... [twin: joint position limit]"},
         {"task": "u", "success": False, "protective_stop": False, "holds": 3, "end_reason": "max_steps (far)"},
         {"task": "u", "success": False, "protective_stop": False, "holds": 0, "end_reason": "max_steps (far)"},
-        {"task": "u", "success": True, "protective_stop": True, "holds": 0,
-         "end_reason": "success [twin: contact force 121 N above 120 N]"},
+        {"task": "u", "success": False, "protective_stop": True, "holds": 0,
+         "end_reason": "protective_stop [twin: contact force 121 N above 120 N] (collision: gripper touched table)"},
     ]
     assert [end_class(r) for r in rows] == ["success", "protective stop: contact force", "protective stop: joint limit",
                                             "max steps, held by safety", "max steps",
-                                            "success, then protective stop: contact force"]
+                                            "protective stop: contact force"]
     s = summarise(rows, ["t", "u"])
     assert s["tasks"]["t"]["successes"] == 1 and s["tasks"]["t"]["episodes"] == 3
-    assert s["all"]["rate"] == pytest.approx(2 / 6)
-    assert s["all"]["wilson95"] == pytest.approx(list(wilson_interval(2, 6)))
+    assert s["all"]["rate"] == pytest.approx(1 / 6)
+    assert s["all"]["wilson95"] == pytest.approx(list(wilson_interval(1, 6)))
     assert s["tasks"]["u"]["ends"] == {"max steps": 1, "max steps, held by safety": 1,
-                                       "success, then protective stop: contact force": 1}
+                                       "protective stop: contact force": 1}
 
 
 def test_keep_best_prefers_more_successes(checkpoints, tmp_path):
