@@ -57,6 +57,8 @@ def _relative_meta(meta: dict) -> dict:
             prov[key]["folder"] = repo_relative(prov[key]["folder"])
     for s in prov.get("scorers", {}).values():
         s["folder"] = repo_relative(s["folder"])
+    if "files" in prov:
+        prov["files"] = {repo_relative(k): v for k, v in prov["files"].items()}
     return out
 
 
@@ -75,6 +77,9 @@ def export_rows(root: Path, rows: list[dict], traces: bool) -> list[dict]:
     recorded distance of every step, 6 significant digits) when ``traces``."""
     out = []
     for r in rows:
+        if not (Path(root) / str(r.get("episode_dir"))).is_dir():
+            raise ValueError(f"{Path(root) / 'results' / r['cell']}: trial {r['trial']}'s episode folder "
+                             f"{r.get('episode_dir')} is missing; `campaign --resume` re-runs it")
         row = {k: r.get(k) for k in FIELDS}
         if traces:
             row["smd_trace"] = _smd_trace(Path(root) / r["episode_dir"] / "steps.jsonl")

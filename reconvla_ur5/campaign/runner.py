@@ -64,12 +64,51 @@ def _artifact_sha256(folder: Path | None, stem: str) -> str | None:
 
 
 def check_same_artifacts(stored: dict, now: dict, root: Path) -> None:
-    """A resumed campaign must run on the artifacts it started with: trials of one campaign
-    never mix policies or calibrations."""
+    """A resumed campaign must run on the artifacts and inputs it started with: trials of one
+    campaign never mix policies, calibrations, loop configurations, tasks or scene files."""
     for key in ("policy", "cqr", "smd", "scorers"):
         if stored.get(key) != now.get(key):
             raise ValueError(f"{root / 'campaign.json'}: the {key} artifacts changed since this campaign started "
                              f"({stored.get(key)} → {now.get(key)}); its trials would mix them: start a new --out")
+    changed = sorted(f for f in set(stored.get("files", {})) | set(now.get("files", {}))
+                     if stored.get("files", {}).get(f) != now.get("files", {}).get(f))
+    if "files" in stored and changed:
+        raise ValueError(f"{root / 'campaign.json'}: {', '.join(changed)} changed since this campaign started; its "
+                         f"trials would mix them: restore the file(s) or start a new --out")
+
+
+def input_files(spec: CampaignSpec, base) -> dict[str, str | None]:
+    """sha256 of every file a trial reads besides the calibration artifacts (hashed apart):
+    the loop configuration, every file of the policy checkpoint, the task files of the grid,
+    the conditions, workspace and object catalogue. Keys are the paths (the shipped copy of
+    ``campaign.json`` makes them repo-relative)."""
+    from reconvla_ur5.envs.conditions import CONDITIONS_PATH
+    from reconvla_ur5.envs.objects import CATALOGUE_PATH
+    from reconvla_ur5.envs.tasks import TASKS_DIR, WORKSPACE_PATH
+
+    paths = [Path(spec.config), CONDITIONS_PATH, WORKSPACE_PATH, CATALOGUE_PATH]
+    paths += [TASKS_DIR / f"{t}.toml" for t in sorted({c.task for c in spec.cells})]
+    ckpt = base.policy.checkpoint
+    if ckpt is not None and Path(ckpt).is_dir():
+        paths += sorted(f for f in Path(ckpt).iterdir() if f.is_file() and f.suffix in (".json", ".safetensors"))
+    return {str(Path(f).resolve()): sha256_file(f) for f in paths}
+
+
+def code_version() -> str | None:
+    """The checkout's commit (``+dirty`` with uncommitted changes to tracked files), or
+    ``None`` outside a git checkout — recorded per run, printed by the report."""
+    import subprocess
+
+    from reconvla_ur5.files import REPO_ROOT
+
+    try:
+        head = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(REPO_ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("+dirty" if dirty else "")
 
 
 def check_artifacts(spec: CampaignSpec) -> dict:
@@ -107,7 +146,7 @@ def check_artifacts(spec: CampaignSpec) -> dict:
             "smd": {"folder": str(r.smd), "sha256": _artifact_sha256(r.smd, "smd")},
             "scorers": {n: {"folder": str(f), "sha256": _artifact_sha256(f, "cqr")}
                         for n, f in spec.scorers.items()},
-            "smd_threshold": threshold, "latent_dim": latent,
+            "files": input_files(spec, base), "smd_threshold": threshold, "latent_dim": latent,
             "k": spec.k if spec.k is not None else base.reliability.k}
 
 
@@ -318,13 +357,13 @@ def plan(spec: CampaignSpec, store: CampaignStore, resume: bool) -> tuple[list[d
     token = uuid.uuid4().hex[:8]
     for cell in spec.cells:
         for i in range(spec.trials):
-            if store.done(cell.id, i):
+            if store.done(cell.id, i) and not (resume and store.orphaned(cell.id, i)):
                 continue
             name = trial_name(cell.id, i)
             attempt = 1
-            if name in markers:
+            if name in markers or store.done(cell.id, i):  # interrupted, or its episode folder was deleted
                 interrupted.append(name)
-                attempt = int(markers[name].get("attempt", 1)) + 1
+                attempt = int(markers.get(name, {}).get("attempt", 1)) + 1
             store.discard_partial(cell.id, i)
             jobs.append({"root": str(store.root), "token": token, "campaign": spec.name, "cell": cell.as_dict(),
                          "index": i, "seed": trial_seed(spec.seed, cell, i), "attempt": attempt,
@@ -421,7 +460,7 @@ def run_campaign(spec: CampaignSpec, out: Path, *, resume: bool = False, workers
             "runs": (meta or {}).get("runs", [])}
     jobs, interrupted = plan(spec, store, resume)
     meta["runs"].append({"started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "workers": workers,
-                         "backend": backend,
+                         "backend": backend, "code": code_version(),
                          "trials_per_cell": spec.trials, "pending": len(jobs), "interrupted": interrupted})
     store.write_campaign(meta)
     store.clear_staging()

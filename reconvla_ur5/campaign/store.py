@@ -73,6 +73,10 @@ class CampaignStore:
     def done(self, cell_id: str, index: int) -> bool:
         return self.row_path(cell_id, index).is_file()
 
+    def orphaned(self, cell_id: str, index: int) -> bool:
+        """A row whose episode folder is gone: the trial's record is incomplete, so it does not count."""
+        return self.done(cell_id, index) and not (self.episodes / trial_name(cell_id, index)).is_dir()
+
     def markers(self) -> dict[str, dict]:
         """In-progress markers by trial name (trials that started and have no row yet)."""
         out = {}
@@ -87,9 +91,10 @@ class CampaignStore:
         write_json_durable(self.running / f"{name}.json", info)
 
     def discard_partial(self, cell_id: str, index: int) -> None:
-        """Remove what an interrupted trial left: its episode folder (no row means it never
-        counted) and its marker."""
+        """Remove what an interrupted or orphaned trial left: its row (an orphan's), its episode
+        folder (no row means it never counted) and its marker."""
         name = trial_name(cell_id, index)
+        self.row_path(cell_id, index).unlink(missing_ok=True)
         shutil.rmtree(self.episodes / name, ignore_errors=True)
         (self.running / f"{name}.json").unlink(missing_ok=True)
 

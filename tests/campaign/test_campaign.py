@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -225,3 +226,42 @@ def test_resume_refuses_changed_calibration(helpers, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "smd artifacts changed" in err and err.count("\n") == 1
     assert (out / "campaign.json").read_text() == before and len(_rows(out)) == 1
+
+
+@pytest.mark.parametrize("edit", ["loop config", "policy config"])
+def test_resume_refuses_changed_inputs(helpers, tmp_path, capsys, edit):
+    """Every file a trial reads is hashed: an edited loop configuration or policy config.json
+    (same paths) would mix trials of two set-ups in one campaign."""
+    make_cell, write_spec = helpers
+    cell = make_cell(tmp_path / "c")
+    spec = write_spec(tmp_path / "spec.toml", cell / "sim.toml", trials=1, max_steps=2, modes=("default",))
+    out = tmp_path / "out"
+    assert cli.main(["campaign", "--spec", str(spec), "--out", str(out), "--quiet"]) == 0
+    meta = json.loads((out / "campaign.json").read_text())
+    assert meta["runs"][0]["code"] and str(cell / "sim.toml") in meta["provenance"]["files"]
+    target = cell / "sim.toml" if edit == "loop config" else cell / "ckpt" / "config.json"
+    if edit == "loop config":
+        target.write_text(target.read_text().replace('mode = "enforce"', 'mode = "observe"', 1))
+    else:
+        target.write_text(json.dumps({**json.loads(target.read_text()), "num_steps": 4}))
+    assert cli.main(["campaign", "--spec", str(spec), "--out", str(out), "--resume", "--trials-per-cell", "2",
+                     "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert target.name in err and "changed since this campaign started" in err and err.count("\n") == 1
+    assert len(_rows(out)) == 1
+
+
+def test_a_row_without_its_episode_is_rerun_and_not_reported(cell, helpers, tmp_path, capsys):
+    _, write_spec = helpers
+    spec = write_spec(tmp_path / "spec.toml", cell / "sim.toml", trials=2, max_steps=2, modes=("default",))
+    out = tmp_path / "out"
+    assert cli.main(["campaign", "--spec", str(spec), "--out", str(out), "--quiet"]) == 0
+    lost = next(r for r in _rows(out) if r["trial"] == 1)
+    shutil.rmtree(out / lost["episode_dir"])
+    assert cli.main(["report", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert lost["episode_dir"] in err and "--resume" in err and err.count("\n") == 1
+    assert cli.main(["campaign", "--spec", str(spec), "--out", str(out), "--resume", "--quiet"]) == 0
+    again = next(r for r in _rows(out) if r["trial"] == 1)
+    assert again["attempt"] == 2 and again["seed"] == lost["seed"] and (out / again["episode_dir"]).is_dir()
+    assert cli.main(["report", str(out)]) == 0
