@@ -124,16 +124,17 @@ def sha256_file(path: str | Path) -> str | None:
     return h.hexdigest()
 
 
-def repo_relative(path: str | Path | None) -> str | None:
-    """``path`` as written in committed reports: relative to the checkout when inside it, else
-    ``<outside>/NAME`` — a report never carries the folder layout of the machine it ran on."""
+def repo_relative(path: str | Path | None, root: str | Path = REPO_ROOT) -> str | None:
+    """``path`` as written in committed reports: relative to the checkout ``root`` when inside
+    it, else ``<outside>/NAME`` — a report never carries the folder layout of the machine it
+    ran on."""
     if path is None:
         return None
     p = Path(path)
     if not p.is_absolute():
         return str(p)
     try:
-        return str(p.resolve().relative_to(REPO_ROOT))
+        return str(p.resolve().relative_to(Path(root).resolve()))
     except ValueError:
         return f"<outside>/{p.name}"
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from reconvla_ur5.campaign.store import CAMPAIGN_JSON, CampaignStore
-from reconvla_ur5.files import repo_relative, write_text_atomic
+from reconvla_ur5.files import REPO_ROOT, repo_relative, write_text_atomic
 
 TRIALS_JSONL = "trials.jsonl"
 FIELDS = ("campaign", "cell", "cell_axes", "trial", "seed", "attempt", "task", "condition", "mode", "smd_gate",
@@ -39,26 +39,32 @@ class Results:
 
 
 def _relative_meta(meta: dict) -> dict:
-    """``campaign.json`` with every path repo-relative (the provenance's folders, the spec's
-    source and config)."""
+    """``campaign.json`` with every path relative to the checkout the campaign ran in (its
+    ``checkout``; this one for older campaigns): the provenance's folders and files, the
+    spec's source and config."""
     out = json.loads(json.dumps(meta))
+    root = out.pop("checkout", None) or REPO_ROOT
+
+    def rel(path):
+        return repo_relative(path, root)
+
     spec = out.get("spec", {})
     for key in ("source", "config"):
         if key in spec:
-            spec[key] = repo_relative(spec[key])
-    spec["scorers"] = {k: repo_relative(v) for k, v in spec.get("scorers", {}).items()}
+            spec[key] = rel(spec[key])
+    spec["scorers"] = {k: rel(v) for k, v in spec.get("scorers", {}).items()}
     if "config" in out:
-        out["config"] = repo_relative(out["config"])
+        out["config"] = rel(out["config"])
     prov = out.get("provenance", {})
     if "checkpoint" in prov.get("policy", {}):
-        prov["policy"]["checkpoint"] = repo_relative(prov["policy"]["checkpoint"])
+        prov["policy"]["checkpoint"] = rel(prov["policy"]["checkpoint"])
     for key in ("cqr", "smd"):
         if key in prov:
-            prov[key]["folder"] = repo_relative(prov[key]["folder"])
+            prov[key]["folder"] = rel(prov[key]["folder"])
     for s in prov.get("scorers", {}).values():
-        s["folder"] = repo_relative(s["folder"])
+        s["folder"] = rel(s["folder"])
     if "files" in prov:
-        prov["files"] = {repo_relative(k): v for k, v in prov["files"].items()}
+        prov["files"] = {rel(k): v for k, v in prov["files"].items()}
     return out
 
 

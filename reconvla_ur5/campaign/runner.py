@@ -27,7 +27,7 @@ from reconvla_ur5.campaign.spec import CampaignSpec, Cell, trial_seed
 from reconvla_ur5.campaign.store import CampaignStore, trial_name
 from reconvla_ur5.campaign.workers import init_worker_process
 from reconvla_ur5.conventions import ACTION_DIM
-from reconvla_ur5.files import sha256_file
+from reconvla_ur5.files import REPO_ROOT, sha256_file
 
 SCORES_JSON = "scores.json"
 
@@ -98,8 +98,6 @@ def code_version() -> str | None:
     """The checkout's commit (``+dirty`` with uncommitted changes to tracked files), or
     ``None`` outside a git checkout — recorded per run, printed by the report."""
     import subprocess
-
-    from reconvla_ur5.files import REPO_ROOT
 
     try:
         head = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
@@ -456,6 +454,7 @@ def run_campaign(spec: CampaignSpec, out: Path, *, resume: bool = False, workers
         check_same_artifacts(meta["provenance"], provenance, out)
     meta = {"name": spec.name, "experiment": spec.experiment, "spec": spec.to_json(), "config": str(spec.config),
             "provenance": provenance, "k": provenance["k"], "smd_threshold": provenance["smd_threshold"],
+            "checkout": str(REPO_ROOT),  # the shipped copy's paths are made relative to it
             "created_at": (meta or {}).get("created_at", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())),
             "runs": (meta or {}).get("runs", [])}
     jobs, interrupted = plan(spec, store, resume)
