@@ -75,7 +75,9 @@ def load_policy(cfg: LoopConfig):
 
         folder = _require(p.checkpoint, (CONFIG_FILE, WEIGHTS_FILE), "compact policy checkpoint",
                           "[policy] checkpoint", cfg.source, "train it with `reconvla-ur5 train-policy`")
-        return CompactFlowPolicy.from_checkpoint(folder)
+        policy = CompactFlowPolicy.from_checkpoint(folder)
+        policy.warm_up(cfg.reliability.k)
+        return policy
     from reconvla_ur5.policy.pi0 import Pi0Adapter
 
     if p.checkpoint is None or not p.checkpoint.is_dir():

@@ -17,6 +17,10 @@ Shape (π0 in miniature):
   is batched over K, with the noise drawn from the caller's ``torch.Generator``.
 - **Training target** (π0): ``x_t = t·ε + (1−t)·a``, ``u_t = ε − a``, MSE on ``v_t − u_t``.
 
+Sampling runs this maths through traced, frozen graphs of the same operations (see "Inference
+without per-operation overhead" below; ``fast=False`` or ``RECONVLA_COMPACT_FAST=0``: the
+eager modules).
+
 States and actions are normalised with mean/std stored in the checkpoint; ``sample`` returns
 unnormalised actions in the project's convention (``reconvla_ur5.conventions``), the grip snapped to open (0) / closed (1)
 as the demonstrations command it (``grip_threshold``).
@@ -24,11 +28,14 @@ as the demonstrations command it (``grip_threshold``).
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
 import re
+import threading
 import time
+import warnings
 import zlib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -346,6 +353,223 @@ class CompactFlowModel(nn.Module):
         return DenoiseResult(x, z, v)
 
 
+# ── Inference without per-operation overhead ─────────────────────────────
+#
+# At ~1 M parameters, eager PyTorch spends about half of a K = 1 call dispatching the ~100
+# small operations of each Euler step rather than computing. For sampling only, the policy
+# runs two traced, frozen TorchScript graphs made from copies of the current weights: the
+# prefix encoder (``encode_prefix`` traced as it is) and the whole Euler loop for one K,
+# unrolled (``_EulerLoop``). The loop does the expert's operations on the same operands, so
+# it gives the eager results bit for bit on this machine's kernels (the tests allow 1e-5);
+# what it saves besides the per-operation dispatch:
+#
+# - the schedule's ten time embeddings, computed once per graph instead of every step;
+# - the K-fold expanded prefix: all K·H action tokens attend to the batch-1 prefix in one
+#   attention, its padding mask turned into the additive form once per observation (the
+#   eager attention converts the boolean mask in each of its 30 calls);
+# - Python: each graph runs in TorchScript's interpreter, one call per sample.
+#
+# Training (``flow_loss``, gradients) and ``CompactFlowModel.denoise`` stay eager: they are
+# the reference. The graphs are dropped and rebuilt when a weight changes (in-place updates,
+# ``load_state_dict`` included, bump a tensor's version) and are not used while a forward
+# hook is registered on the model, since a graph would not call it.
+# ``RECONVLA_COMPACT_FAST=0`` or ``CompactFlowPolicy(..., fast=False)`` turns them off.
+
+FAST_ENV = "RECONVLA_COMPACT_FAST"
+_MAX_DENOISE_GRAPHS = 8  # one per K; a caller uses a handful (1, 10, 40)
+
+
+class GraphBuildError(RuntimeError):
+    """Tracing or freezing an inference graph failed; the policy then samples eagerly."""
+
+
+def fast_default() -> bool:
+    """The fast inference path is on unless ``RECONVLA_COMPACT_FAST`` is 0 / false / no / off."""
+    return os.environ.get(FAST_ENV, "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+class _PrefixGraph(nn.Module):
+    """``encode_prefix`` of one observation as a tuple ``(k0, v0, k1, v1, ..., mask)``; the
+    mask additive, 0 where a token may be attended and -inf on padding words (what the
+    attention makes of the boolean mask on every eager call)."""
+
+    def __init__(self, model: CompactFlowModel):
+        super().__init__()
+        self.model = _copy(model)
+
+    def forward(self, images: tuple[torch.Tensor, ...], words: torch.Tensor,
+                state_norm: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        cams = dict(zip(self.model.config.cameras, images, strict=True))
+        prefix = self.model.encode_prefix(cams, words, state_norm)
+        mask = torch.zeros(prefix.mask.shape, dtype=torch.float32).masked_fill(~prefix.mask,
+                                                                               float("-inf"))
+        return (*(t for kv in prefix.kv for t in kv), mask)
+
+
+class _EulerLoop(nn.Module):
+    """``CompactFlowModel.denoise`` for ``k`` candidates sharing one batch-1 prefix, unrolled.
+
+    Made from a copy of the model's modules, doing each step's operations as ``expert`` does
+    them (the same products on the same operands, so the same float32 results), on the
+    ``(k·H, width)`` rows of all candidates; only the schedule's time embeddings are computed
+    here, once. ``forward(noise, prefix)`` takes the noise ``(k, H, A)`` and the batch-1 prefix
+    as ``_PrefixGraph`` gives it, and returns the actions, ``z_a`` and the last velocity as
+    ``denoise`` does. All sizes are constants: the trace holds no shape arithmetic.
+    """
+
+    def __init__(self, model: CompactFlowModel, k: int):
+        super().__init__()
+        cfg = model.config
+        self.k, self.chunk, self.width, self.heads = k, cfg.chunk_size, cfg.width, cfg.heads
+        self.steps, self.dt = cfg.num_steps, -1.0 / cfg.num_steps
+        for name in ("action_in_proj", "action_time_mlp_in", "action_time_mlp_out", "layers",
+                     "final_norm", "action_out_proj"):
+            setattr(self, name, _copy(getattr(model, name)))
+        with torch.no_grad():
+            # t = 1, 1 - 1/N, ..., as denoise makes them (float32), embedded once.
+            t = torch.tensor([1.0 + step * self.dt for step in range(self.steps)])
+            self.register_buffer("time_emb", time_embedding(t, cfg.width))  # (N, width)
+            # (k·H, width): the rows of all candidates
+            self.register_buffer("action_pos", model.action_pos.detach().repeat(k, 1))
+
+    def forward(self, noise: torch.Tensor, prefix: tuple[torch.Tensor, ...]
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        k, h, w, heads = self.k, self.chunk, self.width, self.heads
+        m, hd = k * h, w // heads
+        kv, mask = prefix[:-1], prefix[-1]
+        x = z = v = noise
+        for step in range(self.steps):
+            temb = self.time_emb[step:step + 1].expand(m, -1)
+            hid = torch.cat([self.action_in_proj(x.view(m, -1)), temb], -1)
+            hid = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(hid))) + self.action_pos
+            for i, layer in enumerate(self.layers):
+                y = layer.norm_self(hid)
+                q = layer.self_attn.q(y).view(k, h, heads, hd).transpose(1, 2)
+                key, val = layer.self_attn.kv(y).view(k, h, 2, heads, hd).permute(2, 0, 3, 1, 4)
+                y = F.scaled_dot_product_attention(q, key, val).transpose(1, 2).reshape(m, w)
+                hid = hid + layer.self_attn.out(y)
+                # All k·H action tokens attend to the one shared prefix: a batch-1 attention.
+                q = layer.cross_attn.q(layer.norm_cross(hid)).view(1, m, heads, hd).transpose(1, 2)
+                y = F.scaled_dot_product_attention(q, kv[2 * i], kv[2 * i + 1], attn_mask=mask)
+                hid = hid + layer.cross_attn.out(y.transpose(1, 2).reshape(m, w))
+                hid = hid + layer.mlp(layer.norm_mlp(hid))
+            z = self.final_norm(hid)
+            v = self.action_out_proj(z).view(k, h, -1)
+            x = x + self.dt * v
+        return x, z.view(k, h, w), v
+
+
+def _copy(module: nn.Module) -> nn.Module:
+    """A detached copy of a module, so that a graph owns its weights."""
+    return copy.deepcopy(module).requires_grad_(False)
+
+
+class InferenceGraphs:
+    """The traced prefix and Euler-loop graphs of one model: built lazily (the prefix graph on
+    the first sample, one loop graph per K), dropped when the weights change.
+
+    ``prepare(model)`` says whether the graphs may serve ``model`` now — False while a forward
+    hook is registered, or for weights off the CPU or not float32 — and drops stale graphs.
+    Copying or pickling a policy copies no graphs (they are rebuilt on first use).
+    """
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._key: list | None = None
+        self._usable = False  # the weights are float32 on the CPU
+        self._prefix: tuple | None = None  # (input shapes, graph)
+        self._denoise: dict[int, torch.jit.ScriptModule] = {}
+        self.builds = 0  # graphs traced so far (tests and benchmarks read it)
+        self.failed = ""  # why tracing failed once (then sampling stays eager)
+
+    def __reduce__(self):
+        return (InferenceGraphs, ())
+
+    @staticmethod
+    def _state_key(model: CompactFlowModel) -> list | None:
+        """Identity, storage and version of every weight (None while a forward hook is set).
+
+        A plain walk of the module tree (``model.modules()`` costs more than this whole key).
+        """
+        if nn.modules.module._global_forward_hooks or nn.modules.module._global_forward_pre_hooks:
+            return None
+        tensors: list = []
+        stack: list = [model]
+        while stack:
+            module = stack.pop()
+            if module is None:  # a submodule slot set to None
+                continue
+            if module._forward_hooks or module._forward_pre_hooks:
+                return None
+            tensors.extend(module._parameters.values())
+            if module._buffers:
+                tensors.extend(module._buffers.values())
+            stack.extend(module._modules.values())
+        tensors = [t for t in tensors if t is not None]
+        return [id(model), model.config, *map(id, tensors), *[t.data_ptr() for t in tensors],
+                *[t._version for t in tensors]]
+
+    def prepare(self, model: CompactFlowModel) -> bool:
+        key = self._state_key(model)
+        if key is None or self.failed:
+            return False
+        if key != self._key:
+            usable = all(t.device.type == "cpu" and t.dtype == torch.float32
+                         for t in (*model.parameters(), *model.buffers()))
+            with self._lock:
+                self._key, self._usable, self._prefix, self._denoise = key, usable, None, {}
+        return self._usable
+
+    def encode_prefix(self, model: CompactFlowModel, images: tuple[torch.Tensor, ...],
+                      words: torch.Tensor, state_norm: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """A batch-1 observation's prefix as ``_PrefixGraph`` gives it (under inference mode)."""
+        shapes = (tuple(t.shape for t in images), words.shape, state_norm.shape)
+        with self._lock:
+            if self._prefix is None or self._prefix[0] != shapes:
+                graph = self._build(lambda: _PrefixGraph(model), (images, words, state_norm))
+                self._prefix = (shapes, graph)
+            graph = self._prefix[1]
+        return _run(graph, images, words, state_norm)
+
+    def denoise(self, model: CompactFlowModel, prefix: tuple[torch.Tensor, ...],
+                noise: torch.Tensor) -> DenoiseResult:
+        """``model.denoise`` for K noises sharing one prefix, as ``encode_prefix`` gives it."""
+        k = noise.shape[0]
+        with self._lock:
+            graph = self._denoise.get(k)
+            if graph is None:
+                if len(self._denoise) >= _MAX_DENOISE_GRAPHS:
+                    self._denoise.pop(next(iter(self._denoise)))  # the oldest K
+                graph = self._build(lambda: _EulerLoop(model, k), (noise, prefix))
+                self._denoise[k] = graph
+        return DenoiseResult(*_run(graph, noise, prefix))
+
+    def _build(self, make, example: tuple) -> torch.jit.ScriptModule:
+        if self.failed:
+            raise GraphBuildError(self.failed)
+        # Made outside inference mode, so that the copied weights are ordinary tensors.
+        # torch 2.11 marks torch.jit deprecated in favour of torch.compile; on this model, one
+        # CPU thread, torch.compile took ~2 min to compile in a side test and then ran no faster
+        # than the frozen trace (docs/bench-throughput.md). The warnings are expected here.
+        try:
+            with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                warnings.simplefilter("ignore", DeprecationWarning)
+                graph = torch.jit.freeze(torch.jit.trace(make().eval(), example, check_trace=False))
+        except Exception as err:
+            self.failed = f"{type(err).__name__}: {err}"
+            raise GraphBuildError(self.failed) from err
+        self.builds += 1
+        return graph
+
+
+def _run(graph: torch.jit.ScriptModule, *args):
+    # The profiling executor's passes add nothing on a CPU without a fuser and cost two slow
+    # first runs; with them off the frozen graph runs as traced.
+    with torch.jit.optimized_execution(False):
+        return graph(*args)
+
+
 # ── The policy ───────────────────────────────────────────────────────────
 
 
@@ -354,11 +578,17 @@ class CompactFlowPolicy:
 
     ``CompactFlowPolicy(config)`` builds random weights (identity normalisation);
     ``CompactFlowPolicy.from_checkpoint(folder)`` loads ``config.json`` + ``model.safetensors``.
+    ``fast``: sample through traced graphs of the same operations (see "Inference without
+    per-operation overhead" above); None means on unless ``RECONVLA_COMPACT_FAST=0``. The
+    attribute may be switched at any time.
     """
 
     def __init__(self, config: CompactFlowConfig | None = None,
-                 normalizer: Normalizer | None = None, num_threads: int | None = 1):
+                 normalizer: Normalizer | None = None, num_threads: int | None = 1,
+                 fast: bool | None = None):
         self.config = config or CompactFlowConfig()
+        self.fast = fast_default() if fast is None else bool(fast)
+        self.graphs = InferenceGraphs()
         # Torch threads while sampling (restored after): this model is too small to gain from
         # more, and 2 threads on a loaded 2-core host made K=10 sampling ~12x slower
         # (1.18 s vs 0.09 s). None leaves the process's setting alone.
@@ -383,6 +613,15 @@ class CompactFlowPolicy:
     def reset(self) -> None:
         """The compact policy keeps no per-episode state."""
 
+    def warm_up(self, k: int) -> None:
+        """Build the inference graphs for ``k`` candidates now (one sample of a blank
+        observation), so the first real decision does not pay the 0.3–1.3 s of tracing — longer
+        than a UR5 cell's decision watchdog."""
+        c = self.config
+        blank = Observation({cam: np.zeros((c.image_size, c.image_size, 3), np.uint8) for cam in c.cameras},
+                            np.array([0.0] * (c.state_dim - 2) + [1.0, 0.0]), "", 0.0)
+        self.sample(blank, k, torch.Generator().manual_seed(0))
+
     # ---------------------------------------------------------------------
 
     def sample_from_noise(self, observation: Observation, noise: torch.Tensor) -> Candidates:
@@ -396,11 +635,28 @@ class CompactFlowPolicy:
             torch.set_num_threads(self.num_threads)
         try:
             t0 = time.perf_counter()
-            with torch.no_grad():
-                prefix = self.model.encode_prefix(*self.observation_tensors(observation))
-            t1 = time.perf_counter()
-            result = self.model.denoise(prefix.expand(noise.shape[0]), noise.float())
-            actions = self.unnormalize_actions(result.actions)
+            inputs = self.observation_tensors(observation)
+            noise = noise.float()
+            result = None
+            if self.fast and noise.device.type == "cpu" and self.graphs.prepare(self.model):
+                try:
+                    images, words, state = inputs
+                    with torch.inference_mode():
+                        prefix = self.graphs.encode_prefix(
+                            self.model, tuple(images[c] for c in self.config.cameras), words, state)
+                        t1 = time.perf_counter()
+                        result = self.graphs.denoise(self.model, prefix, noise)
+                        actions = self.unnormalize_actions(result.actions)
+                except GraphBuildError as err:  # e.g. a torch without TorchScript tracing
+                    warnings.warn(f"compact policy: sampling eagerly, the traced graphs failed: "
+                                  f"{err}", RuntimeWarning, stacklevel=2)
+                    result = None
+            if result is None:
+                with torch.no_grad():
+                    prefix = self.model.encode_prefix(*inputs)
+                t1 = time.perf_counter()
+                result = self.model.denoise(prefix.expand(noise.shape[0]), noise)
+                actions = self.unnormalize_actions(result.actions)
             t2 = time.perf_counter()
         finally:
             if torch.get_num_threads() != previous_threads:
@@ -468,7 +724,8 @@ class CompactFlowPolicy:
         os.replace(tmp_config, folder / CONFIG_FILE)
 
     @classmethod
-    def from_checkpoint(cls, folder: str | Path, num_threads: int | None = 1) -> CompactFlowPolicy:
+    def from_checkpoint(cls, folder: str | Path, num_threads: int | None = 1,
+                        fast: bool | None = None) -> CompactFlowPolicy:
         """Load a checkpoint folder written by :meth:`save` (``reconvla-ur5 train-policy``)."""
         folder = Path(folder)
         if not folder.is_dir():
@@ -491,7 +748,7 @@ class CompactFlowPolicy:
         except TypeError as err:
             raise ValueError(f"{cfg_path} 'model': {err}") from None
         tensors = load_file(str(folder / WEIGHTS_FILE))
-        policy = cls(config, num_threads=num_threads)
+        policy = cls(config, num_threads=num_threads, fast=fast)
         norm_keys = set(policy.normalizer.tensors())
         missing = sorted(norm_keys - set(tensors))
         if missing:
