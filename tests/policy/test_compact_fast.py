@@ -248,3 +248,19 @@ def test_a_failed_trace_falls_back_to_eager_with_a_warning(monkeypatch):
     assert np.array_equal(a.actions, ref.sample(obs, 3, torch.Generator().manual_seed(0)).actions)
     assert pol.graphs.failed and pol.graphs.builds == 0
     pol.sample(obs, 3, torch.Generator().manual_seed(0))  # stays eager, no second attempt
+
+
+def test_a_loaded_run_policy_is_warmed_up_for_its_k():
+    """A UR5 cell's decision watchdog is 1 s; tracing takes up to ~1.3 s on a loaded machine, so
+    `load_policy` builds the configured K's graphs before the first decision."""
+    from reconvla_ur5.control.build import load_policy
+    from reconvla_ur5.control.config import load_config
+
+    cfg = load_config()
+    policy = load_policy(cfg)
+    built = policy.graphs.builds
+    assert built >= 2 and cfg.reliability.k in policy.graphs._denoise  # the prefix and the K loop
+    obs = Observation({c: np.full((96, 128, 3), 90, np.uint8) for c in policy.config.cameras},
+                      np.array([0.4, 0.1, 0.3, 0.0, 1.0, 0.0, 0.0, 0.0]), "put the wipes near the red cup", 0.0)
+    policy.sample(obs, cfg.reliability.k, torch.Generator().manual_seed(1))
+    assert policy.graphs.builds == built  # the first real decision traced nothing
