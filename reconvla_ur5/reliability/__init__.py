@@ -34,12 +34,30 @@ Bad input raises a one-line ``ValueError`` naming the argument or file; using a 
 ``fit``/``calibrate`` raises ``RuntimeError``.
 """
 
-from . import baselines, metrics
-from .cqr import CQR, VARIANTS, conformal_rank, features, variant_target
-from .selection import MODES, select
-from .smd import SMD, YoudenCurve, YoudenResult, smd_threshold_quantile, youden_threshold
-from .split import split_by_episode
+import importlib
+
+# Loaded on first use (PEP 562), so that importing one sub-module (``selection``, ``metrics``)
+# does not import the others: ``cqr`` imports torch, seconds that `report` or `run --help` never need.
+_EXPORTS = {"CQR": "cqr", "VARIANTS": "cqr", "conformal_rank": "cqr", "features": "cqr", "variant_target": "cqr",
+            "MODES": "selection", "select": "selection",
+            "SMD": "smd", "YoudenCurve": "smd", "YoudenResult": "smd", "smd_threshold_quantile": "smd",
+            "youden_threshold": "smd", "split_by_episode": "split"}
+_SUBMODULES = ("baselines", "metrics")
 
 __all__ = ["CQR", "SMD", "MODES", "VARIANTS", "YoudenCurve", "YoudenResult", "baselines",
            "conformal_rank", "features", "metrics", "select", "smd_threshold_quantile",
            "split_by_episode", "variant_target", "youden_threshold"]
+
+
+def __getattr__(name: str):
+    if name in _SUBMODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

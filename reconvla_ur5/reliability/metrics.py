@@ -30,12 +30,20 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.stats import rankdata
 
 from ._checks import boolean_vector, finite_vector
 
 AGGREGATIONS = ("max", "mean", "final")
 Z_95 = 1.959963984540054  # Φ⁻¹(0.975)
+
+
+def _ranks(x: np.ndarray, axis=None) -> np.ndarray:
+    """Average ranks (``scipy.stats.rankdata``). scipy.stats is imported here, not at the top:
+    it takes 1.5–2 s to import, and most importers of this module (campaign specs, evaluation,
+    calibration) only want ``AGGREGATIONS`` or ``wilson_interval``."""
+    from scipy.stats import rankdata
+
+    return rankdata(x, axis=axis)
 
 
 def aggregate(step_scores, how: str) -> float:
@@ -65,7 +73,7 @@ def spearman(scores, success) -> float:
     ``success`` (also accepts any numeric second argument of equal length)."""
     x = finite_vector("scores", scores)
     y = finite_vector("success", np.asarray(success, dtype=np.float64), length=x.size)
-    rx, ry = rankdata(x), rankdata(y)
+    rx, ry = _ranks(x), _ranks(y)
     rx -= rx.mean()
     ry -= ry.mean()
     den = math.sqrt(float(rx @ rx) * float(ry @ ry))
@@ -76,7 +84,7 @@ def spearman(scores, success) -> float:
 
 def _u_success(s: np.ndarray, ok: np.ndarray) -> float:
     """Mann–Whitney U of the successful group: #(succ > fail) + ½#(=)."""
-    r = rankdata(s)
+    r = _ranks(s)
     n1 = int(ok.sum())
     return float(r[ok].sum()) - n1 * (n1 + 1) / 2
 
@@ -140,7 +148,7 @@ def _resampled_ranks(s: np.ndarray, ok: np.ndarray, n_resamples: int,
     g, f = s[ok], s[~ok]
     resampled = np.concatenate([g[rng.integers(0, g.size, size=(n_resamples, g.size))],
                                 f[rng.integers(0, f.size, size=(n_resamples, f.size))]], axis=1)
-    return rankdata(resampled, axis=1), g.size, f.size
+    return _ranks(resampled, axis=1), g.size, f.size
 
 
 def _percentile(x: np.ndarray, confidence) -> tuple[float, float]:
@@ -206,7 +214,7 @@ def auroc_difference_interval(scores_a, scores_b, success, *, confidence: float 
                           f[rng.integers(0, f.size, size=(n_resamples, f.size))]], axis=1)
 
     def auc(x: np.ndarray) -> np.ndarray:
-        u = rankdata(x[idx], axis=1)[:, :g.size].sum(axis=1) - g.size * (g.size + 1) / 2
+        u = _ranks(x[idx], axis=1)[:, :g.size].sum(axis=1) - g.size * (g.size + 1) / 2
         return 1.0 - u / (g.size * f.size)
 
     return (auroc(a, ok) - auroc(b, ok), *_percentile(auc(a) - auc(b), confidence))
