@@ -537,8 +537,8 @@ def write_report(data: Results, out: Path, tables: tuple[str, ...] | None = None
            + ("trial i of every mode and gate setting of a task × condition is the same scene and noise seed "
               "(paired)" if paired else "**the cells' seeds differ: comparisons are unpaired (no paired test)**")
            + f"; K = {meta.get('k')}",
-           f"- code: {', '.join(sorted({str(r.get('code')) for r in meta.get('runs', []) if r.get('pending')}))} "
-           f"(the checkout's commit at each run that ran trials)",
+           f"- code: {', '.join(sorted({r.get('code') or 'not recorded' for r in meta.get('runs', []) if r.get('pending')}))}"
+           f" (the checkout's commit at each run that ran trials)",
            f"- policy: {prov.get('policy', {}).get('kind')} `{prov.get('policy', {}).get('checkpoint')}` "
            f"sha256 {prov.get('policy', {}).get('sha256')}",
            f"- CQR: `{prov.get('cqr', {}).get('folder')}` sha256 {prov.get('cqr', {}).get('sha256')}",

@@ -74,13 +74,13 @@ def _smd_trace(path: Path) -> list[float]:
         for line in fh:
             v = json.loads(line).get("smd")
             if v is not None:  # fault records carry no distance
-                out.append(float(f"{float(v):.6g}"))
+                out.append(float(v))  # exact: the sweep and the flags must see the same maxima
     return out
 
 
 def export_rows(root: Path, rows: list[dict], traces: bool) -> list[dict]:
     """The shipped form of a campaign folder's rows: :data:`FIELDS`, plus ``smd_trace`` (the
-    recorded distance of every step, 6 significant digits) when ``traces``."""
+    recorded distance of every step) when ``traces``."""
     out = []
     for r in rows:
         if not (Path(root) / str(r.get("episode_dir"))).is_dir():

@@ -106,7 +106,7 @@ def test_report_tables_and_plots(campaign, capsys):
             traces.append(np.array([json.loads(line)["smd"] for line in fh], dtype=float))
     res = youden_threshold(np.array([t.max() for t in traces]), ~ok, np.concatenate(traces))
     youden = next(t for t in _csv(rep / "threshold.csv") if t["threshold"].startswith("Youden t_s, in sample"))
-    assert float(youden["t_s"]) == pytest.approx(res.threshold, rel=1e-5)
+    assert float(youden["t_s"]) == res.threshold  # the shipped traces are exact
     flagged = np.array([t.max() > float(youden["t_s"]) for t in traces])
     assert float(youden["TPR"]) == pytest.approx(flagged[~ok].mean())
     assert float(youden["FPR"]) == pytest.approx(flagged[ok].mean())
