@@ -43,17 +43,21 @@ def run_suite(suite: Suite, out: Path, results_dir: Path, doc: Path | None, *, r
 def report_suite(suite: Suite, results_dir: Path, doc: Path | None, *, campaigns_dir: Path | None = None,
                  log=print) -> list[str]:
     """Each campaign's report and per-trial data into ``results_dir`` — from its campaign
-    folder under ``campaigns_dir`` when given, else rebuilt from the shipped data — then the
-    generated blocks of ``doc``."""
+    folder under ``campaigns_dir`` when given, else rebuilt from the shipped data (a campaign
+    not shipped yet is left out) — then the generated blocks of ``doc``."""
     from reconvla_ur5.campaign.report import build_report
     from reconvla_ur5.campaign.results_doc import regenerate
 
     source = Path(campaigns_dir) if campaigns_dir is not None else Path(results_dir)
-    folders = []
+    folders, names = [], []
     for name in suite.campaigns:
-        if not (source / name / "campaign.json").is_file():
+        if (source / name / "campaign.json").is_file():
+            names.append(name)
+        elif campaigns_dir is not None:
             raise ValueError(f"{source / name}: no campaign {name!r} here (run `reconvla-ur5 campaign --all`)")
-    for name in suite.campaigns:
+        else:  # its verdicts then read "not decided (campaign not in the results)"
+            log(f"{shown_path(source / name)}: not shipped yet, left out")
+    for name in names:
         out = build_report(source / name, Path(results_dir) / name)
         folders.append(shown_path(out))
         log(f"report: {shown_path(out / 'report.md')}")
