@@ -44,7 +44,7 @@ from reconvla_ur5.robot import interface as ur
 from reconvla_ur5.robot import ur5
 from reconvla_ur5.twin import constants as C
 from reconvla_ur5.twin.controller import (JointMove, JointSpeed, LinearMove, Servo, Speed, mat_to_pose, pose_to_mat,
-                                         validate_range, validate_vector)
+                                         rotvec_to_quat, validate_range, validate_vector)
 
 if TYPE_CHECKING:
     from reconvla_ur5.twin.twin import Twin
@@ -133,12 +133,24 @@ class TwinRTDEControl:
                 return False
             ctl = self._ctl
             servo = ctl.motion if isinstance(ctl.motion, Servo) else Servo(ctl.q_ref)
-            p1, r1 = pose_to_mat(pose)
-            q_goal, reachable = ctl.kin.ik(p1, r1, servo.q_goal, max_iter=100, tol_scale=10.0)  # 1 µm
+            values = pose.tolist()
+            key = (ctl.kin.tcp_version, *values)
+            if ctl.precise:
+                p1, r1 = pose_to_mat(pose)
+                q_goal, reachable = ctl.kin.ik(p1, r1, servo.q_goal, max_iter=100, tol_scale=10.0)  # 1 µm
+            elif key == servo.pose_goal:
+                # The same target again (a held pose): the IK seeded with its own solution
+                # stops at the first check and returns that solution.
+                q_goal, reachable = servo.q_goal, True
+            else:
+                # One IK per target, seeded by extrapolating the last goals (Servo.ik_seed).
+                q_goal, reachable = ctl.kin.ik_quat(values[:3], rotvec_to_quat(values[3:]), servo.ik_seed(),
+                                                    max_iter=100, tol_scale=10.0, jac_cache=servo.jac_cache)  # 1 µm
             if not reachable:
                 ctl.protective_stop("servoL: target pose out of reach")
                 return False
             servo.retarget(q_goal, time, lookahead_time, gain)
+            servo.pose_goal = key
             ctl.start(servo)
             return True
 

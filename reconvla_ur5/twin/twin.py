@@ -25,6 +25,12 @@ trajectory) and faster than real time. ``clock="wall"``: a background thread ste
 physics in real time; every public method takes one lock, so the twin may be driven
 from several threads (``twin.server`` does). Call ``close()`` (or use ``with``) to stop
 the thread. Frames: world = UR base frame (``constants``).
+
+Controller modes. ``Twin(..., precise=False)`` (the default) runs the controller's fast paths
+(``controller.Controller``): the same control law, protective stops at the same physics step
+(within one servo period where a Cartesian target's IK is involved), the same contact log, and
+trajectories equal to ``precise=True``'s — the per-step reference code — within the tolerances
+``tests/twin/test_fast_controller.py`` states (0.1 mm; measured differences are ~1e-5 m or less).
 """
 
 from __future__ import annotations
@@ -64,7 +70,8 @@ class Twin:
     def __init__(self, model: mujoco.MjModel | None = None, *, objects: Sequence[scene.ObjectSpec] = (),
                  options: scene.SceneOptions = scene.SceneOptions(), clock: str = "sim",
                  control_rate_hz: float = ur5.CONTROL_RATE_HZ["e"],
-                 limits: ProtectiveStopLimits | None = None, q0: Sequence[float] = C.HOME_Q_RAD):
+                 limits: ProtectiveStopLimits | None = None, q0: Sequence[float] = C.HOME_Q_RAD,
+                 precise: bool = False):
         from reconvla_ur5.twin.backend import TwinDashboard, TwinGripper, TwinRTDEControl, TwinRTDEReceive
 
         if clock not in CLOCKS:
@@ -78,7 +85,7 @@ class Twin:
         self.control_rate_hz = float(control_rate_hz)
         self.dt_s = float(self.model.opt.timestep)
         self.image_size = tuple(options.image_size)
-        self.controller = Controller(self.model, self.data, limits)
+        self.controller = Controller(self.model, self.data, limits, precise=precise)
         self.lock = threading.RLock()
         self._cond = threading.Condition(self.lock)
         self._renderer: mujoco.Renderer | None = None
@@ -150,6 +157,11 @@ class Twin:
         mujoco.mj_step(self.model, self.data)
         ctl.after_step(self.dt_s)
 
+    def _run_until(self, limit_s: float) -> None:
+        """Sim clock: ``_step`` while the clock reads below ``limit_s`` (``Controller.run_until``:
+        the same steps, without a Python round trip per step through here)."""
+        self.controller.run_until(limit_s, self.dt_s)
+
     def wait_for(self, done: Callable[[], bool], timeout_s: float) -> bool:
         """Let physics run until ``done()`` (checked under the lock) or ``timeout_s`` of
         simulated time passes; returns ``done()``. In the sim clock this steps physics here."""
@@ -177,8 +189,11 @@ class Twin:
         """Let physics run until the simulated clock reads ``sim_time_s``."""
         with self.lock:
             remaining = sim_time_s - self.data.time
+            if remaining > 0 and self.clock == "sim":
+                # Stepping stops at the first step at or past the target (steps are 2 ms).
+                self._run_until(sim_time_s - 1e-9)
+                return
         if remaining > 0:
-            # Stepping stops at the first step at or past the target (steps are 2 ms).
             self.wait_for(lambda: self.data.time >= sim_time_s - 1e-9, remaining + self.dt_s)
 
     def _run_wall_clock(self) -> None:
