@@ -490,11 +490,21 @@ def run_campaign(spec: CampaignSpec, out: Path, *, resume: bool = False, workers
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
-            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=_init_worker, initargs=(spec.to_json(),)) as pool:
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=_init_worker, initargs=(spec.to_json(),))
+            try:
                 futures = [pool.submit(_pool_trial, job) for job in jobs]
                 for fut in as_completed(futures):
                     commit(*fut.result())
+            except BaseException:
+                # Ctrl-C or a failed trial: stop now. Leaving the pool's context would
+                # wait for every queued trial; the interrupted ones re-run on --resume.
+                procs = list((pool._processes or {}).values())  # shutdown() forgets them
+                pool.shutdown(wait=False, cancel_futures=True)
+                for proc in procs:
+                    proc.terminate()
+                raise
+            pool.shutdown()
     finally:
         bar.close()
         store.write_summary(meta)

@@ -81,6 +81,10 @@ def main(argv: list[str]) -> int:
     except (ValueError, FileNotFoundError, ConnectionError) as err:
         print(f"reconvla-ur5 campaign: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"reconvla-ur5 campaign: interrupted; the finished trials are kept, continue with --resume "
+              f"(--out {args.out})", file=sys.stderr)
+        return 130
     print(describe(spec, rows))
     print(f"results: {args.out}  (report: reconvla-ur5 report {args.out})")
     return 0

@@ -265,3 +265,28 @@ def test_a_row_without_its_episode_is_rerun_and_not_reported(cell, helpers, tmp_
     again = next(r for r in _rows(out) if r["trial"] == 1)
     assert again["attempt"] == 2 and again["seed"] == lost["seed"] and (out / again["episode_dir"]).is_dir()
     assert cli.main(["report", str(out)]) == 0
+
+
+def test_ctrl_c_stops_a_multi_worker_campaign(cell, helpers, tmp_path):
+    """Ctrl-C ends the campaign within seconds — the trials still queued do not run first — and
+    --resume completes it."""
+    _, write_spec = helpers
+    spec = write_spec(tmp_path / "spec.toml", cell / "sim.toml", trials=8, max_steps=25, modes=("default",))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "reconvla_ur5.cli", "campaign", "--spec", str(spec), "--out", str(out), "--quiet",
+           "--workers", "2"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            env={**os.environ, "MUJOCO_GL": "egl"})
+    try:
+        _wait_mid_trial(out, proc, timeout_s=180)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    err = proc.stderr.read().decode()
+    assert proc.returncode == 130, err
+    assert "continue with --resume" in err and "Traceback" not in err
+    assert len(_rows(out)) < 8  # it stopped; the queue was not drained
+    assert cli.main(["campaign", "--spec", str(spec), "--out", str(out), "--resume", "--quiet"]) == 0
+    assert sorted(r["trial"] for r in _rows(out)) == list(range(8))
