@@ -540,7 +540,7 @@ def write_report(data: Results, out: Path, tables: tuple[str, ...] | None = None
            f"- code: {', '.join(sorted({r.get('code') or 'not recorded' for r in meta.get('runs', []) if r.get('pending')}))}"
            f" (the checkout's commit at each run that ran trials)",
            f"- policy: {prov.get('policy', {}).get('kind')} `{prov.get('policy', {}).get('checkpoint')}` "
-           f"sha256 {prov.get('policy', {}).get('sha256')}",
+           + ", ".join(f"{name} sha256 {digest}" for name, digest in (prov.get('policy', {}).get('sha256') or {}).items()),
            f"- CQR: `{prov.get('cqr', {}).get('folder')}` sha256 {prov.get('cqr', {}).get('sha256')}",
            f"- SMD: `{prov.get('smd', {}).get('folder')}` sha256 {prov.get('smd', {}).get('sha256')}; "
            f"threshold {_fmt(meta.get('smd_threshold'))}",
