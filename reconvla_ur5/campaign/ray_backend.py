@@ -62,6 +62,13 @@ def _trial_runner_class():
         """One warm worker: the set-up of a local pool worker, plus the provenance check."""
 
         def __init__(self, spec, provenance: dict, files: dict[str, str], root: str):
+            import os
+
+            from reconvla_ur5.policy.compact import FAST_ENV
+
+            # The compact policy's traced graphs hung an actor that Ray restarted after a crash
+            # (tests/campaign/test_ray_backend.py); the eager modules give bit-identical trials.
+            os.environ[FAST_ENV] = "0"
             self._args = (spec, provenance, files, root)
 
         def check(self) -> int:
