@@ -395,8 +395,8 @@ def plot_success_bars(rows: list[dict], path: Path) -> None:
             _, _, p, lo, hi = _rate(cells[(t, m)])
             xs.append(i + (j - (len(modes) - 1) / 2) * width)
             ps.append(p)
-            err[0].append(p - lo)
-            err[1].append(hi - p)
+            err[0].append(max(p - lo, 0.0))  # Wilson's bound at 0 or n successes can miss p by rounding
+            err[1].append(max(hi - p, 0.0))
         ax.bar(xs, ps, width, yerr=err, capsize=3, label=m)
     ax.set_xticks(range(len(tasks)), [t.replace("_", " ") for t in tasks], rotation=15, fontsize=7)
     ax.set_ylim(0, 1.05)

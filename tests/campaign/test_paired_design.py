@@ -237,3 +237,10 @@ def test_shipped_results_rebuild_docs_results_md(tmp_path):
         for csv in (REPO / "docs" / "results" / name).glob("*.csv"):
             assert (tmp_path / "results" / name / csv.name).read_text() == csv.read_text(), csv
         assert load_results(tmp_path / "results" / name).rows == load_results(REPO / "docs" / "results" / name).rows
+
+
+def test_success_bars_take_a_cell_that_always_succeeds(tmp_path):
+    """Wilson's upper bound at n successes of n = 30 falls 1e-16 below the rate: no negative bar."""
+    rows = [_row("wipes_near_red_cup", "default", i, True) for i in range(30)]
+    rep.plot_success_bars(rows, tmp_path / "bars.png")
+    assert (tmp_path / "bars.png").stat().st_size > 0
