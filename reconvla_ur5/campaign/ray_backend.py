@@ -28,7 +28,7 @@ def content_hashes(spec) -> dict[str, str]:
     """sha256 of every file a trial reads besides the artifacts ``check_artifacts`` hashes: the
     loop configuration, the checkpoint's JSON, the task and condition files, the twin's assets
     (repository-relative names where they are in the checkout)."""
-    from reconvla_ur5.campaign.runner import base_config
+    from reconvla_ur5.campaign.runner import base_config, checkout_name
     from reconvla_ur5.files import REPO_ROOT, sha256_file
 
     files = [Path(spec.config)]
@@ -37,11 +37,7 @@ def content_hashes(spec) -> dict[str, str]:
         files += sorted(ckpt.glob("*.json"))
     files += sorted((REPO_ROOT / "tasks").glob("*.toml")) + sorted((REPO_ROOT / "sim").glob("*"))
 
-    def name(f: Path) -> str:
-        f = f.resolve()
-        return str(f.relative_to(REPO_ROOT)) if f.is_relative_to(REPO_ROOT) else str(f)
-
-    return {name(f): sha256_file(f) for f in files if f.is_file()}
+    return {checkout_name(f): sha256_file(f) for f in files if f.is_file()}
 
 
 def check_same_files(expected: dict[str, str], here: dict[str, str]) -> None:

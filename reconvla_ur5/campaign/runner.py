@@ -80,8 +80,7 @@ def check_same_artifacts(stored: dict, now: dict, root: Path) -> None:
 def input_files(spec: CampaignSpec, base) -> dict[str, str | None]:
     """sha256 of every file a trial reads besides the calibration artifacts (hashed apart):
     the loop configuration, every file of the policy checkpoint, the task files of the grid,
-    the conditions, workspace and object catalogue. Keys are the paths (the shipped copy of
-    ``campaign.json`` makes them repo-relative)."""
+    the conditions, workspace and object catalogue, keyed by :func:`checkout_name`."""
     from reconvla_ur5.envs.conditions import CONDITIONS_PATH
     from reconvla_ur5.envs.objects import CATALOGUE_PATH
     from reconvla_ur5.envs.tasks import TASKS_DIR, WORKSPACE_PATH
@@ -91,7 +90,14 @@ def input_files(spec: CampaignSpec, base) -> dict[str, str | None]:
     ckpt = base.policy.checkpoint
     if ckpt is not None and Path(ckpt).is_dir():
         paths += sorted(f for f in Path(ckpt).iterdir() if f.is_file() and f.suffix in (".json", ".safetensors"))
-    return {str(Path(f).resolve()): sha256_file(f) for f in paths}
+    return {checkout_name(f): sha256_file(f) for f in paths}
+
+
+def checkout_name(path: Path) -> str:
+    """A file's name as every node of a campaign writes it: relative to the checkout when inside
+    it (nodes may hold the checkout at different paths), else absolute."""
+    f = Path(path).resolve()
+    return str(f.relative_to(REPO_ROOT)) if f.is_relative_to(REPO_ROOT) else str(f)
 
 
 def code_version() -> str | None:
