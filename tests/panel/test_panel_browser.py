@@ -132,6 +132,16 @@ def scroll_to(page, selector: str) -> None:
                          selector), f"{selector} is not on the page"
 
 
+# The status block's and the first two plots' boxes in one DOM call: the panel re-renders them
+# several times a second, and a locator's bounding_box() on an element replaced between its find
+# and its measure returns None.
+PLOT_BOXES = """() => {
+  const box = e => { const r = e.getBoundingClientRect(); return {x: r.x, y: r.y, width: r.width, height: r.height}; };
+  const plots = [...document.querySelectorAll(".uplot")].map(p => p.querySelector("canvas"));
+  return [box(document.querySelector("#reconvla-status")), box(plots[0]), box(plots[1])];
+}"""
+
+
 def decode(png: bytes) -> np.ndarray:
     """A viewport screenshot (``page.screenshot()``: the page as the operator sees it) as RGB."""
     import io
@@ -174,9 +184,8 @@ def test_page_shows_robot_candidates_plots_and_cameras(browser, serve, cell, art
     where = {}
 
     def locate():  # after each scroll: the side panel's blocks change height as the run goes on
-        status = page.locator("#reconvla-status").bounding_box()
+        status, where["smd"], where["cqr"] = page.evaluate(PLOT_BOXES)
         where["view"] = {"x": 0, "y": 0, "width": status["x"] - 20, "height": page.viewport_size["height"]}
-        where["smd"], where["cqr"] = (plots.nth(i).locator("canvas").first.bounding_box() for i in (0, 1))
 
     locate()
     grey = (155, 160, 165)  # the UR5's DAE visuals: light grey links, blue-grey joint caps
