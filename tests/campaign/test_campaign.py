@@ -11,11 +11,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support.cells import LATENT
 
 from reconvla_ur5 import cli
 from reconvla_ur5.calibration.smd import read_campaign
+from reconvla_ur5.campaign import runner
 from reconvla_ur5.campaign.spec import Cell, load_spec, trial_seed
 from reconvla_ur5.campaign.store import CampaignStore
+from reconvla_ur5.conventions import action_from_target
+from reconvla_ur5.envs import task_env
+from reconvla_ur5.envs.expert import ScriptedExpert
+from reconvla_ur5.policy.protocol import Candidates
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -36,7 +42,9 @@ def test_two_trials_per_cell_end_to_end(cell, helpers, tmp_path, capsys):
     assert {(r["cell"], r["trial"]) for r in rows} == {(c, i) for c in cells for i in (0, 1)}
     for r in rows:
         assert r["seed"] == trial_seed(7, Cell(**r["cell_axes"]), r["trial"]) and r["attempt"] == 1
+        # Three decisions cannot finish the task: a failure, and the verdict says it ran out of steps.
         assert r["steps"] == 3 and r["k"] == 3 and r["success"] is False
+        assert r["end_reason"].startswith("max_steps (") and r["end_reason"].endswith(")"), r["end_reason"]
         folder = out / r["episode_dir"]
         assert len((folder / "steps.jsonl").read_text().splitlines()) == 3
         assert json.loads((folder / "episode.json").read_text())["seed"] == r["seed"]
@@ -71,6 +79,67 @@ def test_two_trials_per_cell_end_to_end(cell, helpers, tmp_path, capsys):
                      "--trials-per-cell", "3"]) == 0
     after = _rows(out)
     assert len(after) == 6 and all(before[(r["cell"], r["trial"])] == r["wall_s"] for r in after if r["trial"] < 2)
+
+
+class _Oracle:
+    """The scripted expert as the campaign's policy: it reads the trial's scene (privileged
+    state) and proposes its next action as all K candidates, latents of the cell's width.
+    ``stuck_at``: from that phase on it holds the arm where it is, gripper closed."""
+
+    chunk_size, latent_dim = 1, LATENT
+
+    def __init__(self):
+        self.env, self.stuck_at, self.expert = None, None, None
+
+    def reset(self):
+        self.expert = None
+
+    def sample(self, observation, k, generator):
+        robot = self.env.arm.read()
+        state = self.env.privileged_state(robot)
+        if self.expert is None:
+            self.expert = ScriptedExpert(self.env.task)
+            self.expert.reset(state)
+        if self.expert.phase == self.stuck_at:
+            target, grip = robot.tcp_pose_base, 1.0
+        else:
+            target, grip = self.expert.act(state)
+        a = action_from_target(robot.tcp_pose_base, target, grip)
+        return Candidates(np.tile(a, (k, 1, 1)), np.zeros((k, 1, self.latent_dim), np.float32),
+                          {"prefix": 0.0, "denoise": 0.0, "total": 0.0})
+
+
+def test_success_is_the_tasks_verdict(cell, helpers, tmp_path, monkeypatch):
+    """A campaign trial driven by the scripted expert must be a success; the same expert
+    stuck holding the object at the goal (the relation holds, the object is never released)
+    must not be, and its end reason names the rule it failed."""
+    _, write_spec = helpers
+    oracle = _Oracle()
+
+    class Env(task_env.TaskEnv):
+        def __init__(self, cfg):
+            super().__init__(cfg)
+            oracle.env = self
+
+    class Worker(runner._Worker):
+        def __init__(self, spec_json):
+            super().__init__(spec_json)
+            self.policy = oracle
+
+    monkeypatch.setattr(task_env, "TaskEnv", Env)
+    monkeypatch.setattr(runner, "_Worker", Worker)
+    monkeypatch.setattr(runner, "_WORKER", None)
+    spec = write_spec(tmp_path / "ok.toml", cell / "sim.toml", trials=1, max_steps=150, modes=("default",))
+    assert cli.main(["campaign", "--spec", str(spec), "--out", str(tmp_path / "ok"), "--quiet"]) == 0
+    (ok,) = _rows(tmp_path / "ok")
+    assert ok["success"] is True and ok["end_reason"] == "success" and ok["steps"] < 150, ok["end_reason"]
+    oracle.stuck_at = "release"
+    spec = write_spec(tmp_path / "held.toml", cell / "sim.toml", trials=1, max_steps=ok["steps"] + 5,
+                      modes=("default",))
+    assert cli.main(["campaign", "--spec", str(spec), "--out", str(tmp_path / "held"), "--quiet"]) == 0
+    (held,) = _rows(tmp_path / "held")
+    assert held["seed"] == ok["seed"] and held["success"] is False
+    assert held["end_reason"].startswith("max_steps (not released"), held["end_reason"]
 
 
 def test_workers_run_trials_in_processes(cell, helpers, tmp_path):
@@ -125,7 +194,7 @@ def test_sigkill_mid_trial_then_resume(cell, helpers, tmp_path):
     committed = {(r["cell"], r["trial"]) for r in _rows(out)}
     assert (marker["cell"], marker["index"]) not in committed
     assert list((out / "staging").glob(f"{marker['name']}.*"))  # the partial episode is there ...
-    res = subprocess.run(cmd + ["--resume"], cwd=REPO, capture_output=True, text=True, timeout=300,
+    res = subprocess.run(cmd + ["--resume"], cwd=REPO, capture_output=True, text=True, timeout=300, check=False,
                          env={**os.environ, "MUJOCO_GL": "egl"})
     assert res.returncode == 0, res.stderr
     assert f"re-running interrupted trial {marker['name']}" in res.stdout

@@ -8,10 +8,11 @@ import json
 
 import numpy as np
 import pytest
-from scipy.stats import binomtest, spearmanr
+from scipy.stats import binomtest, norm, spearmanr
 from sklearn.metrics import roc_auc_score
 
 from reconvla_ur5 import cli
+from reconvla_ur5.campaign.report import metrics_table
 from reconvla_ur5.campaign.store import CampaignStore
 from reconvla_ur5.reliability.smd import youden_threshold
 
@@ -91,9 +92,11 @@ def test_report_tables_and_plots(campaign, capsys):
         assert float(m["abs_spearman_rho"]) == pytest.approx(abs(spearmanr(x, ok).statistic))
         for name in ("AUC_failure_positive", "A12", "d_cliff_magnitude"):
             assert float(m[f"{name}_lo"]) <= float(m[name]) <= float(m[f"{name}_hi"]), name
-        a12 = float(m["A12"])
-        assert float(m["d_cliff_magnitude"]) == pytest.approx(2 * abs(a12 - 0.5))
+        # A12 and d from the raw scores by brute force over all (success, failure) pairs.
         f, s = x[~ok], x[ok]
+        a12 = ((s[:, None] > f[None, :]) + 0.5 * (s[:, None] == f[None, :])).mean()
+        assert float(m["A12"]) == pytest.approx(a12)
+        assert float(m["d_cliff_magnitude"]) == pytest.approx(2 * abs(a12 - 0.5))
         pooled = np.sqrt(((f.size - 1) * f.var(ddof=1) + (s.size - 1) * s.var(ddof=1)) / (x.size - 2))
         assert float(m["cohens_d_pooled"]) == pytest.approx((f.mean() - s.mean()) / pooled)
     # The random policy's episodes are short: A-PI etc. exist (>= 4 executed actions).
@@ -127,6 +130,33 @@ def test_report_tables_and_plots(campaign, capsys):
     assert cli.main(["report", str(rep), "--holdout", str(rep), "--out", str(campaign / "r3")]) == 0
     oos = [t for t in _csv(campaign / "r3" / "threshold.csv") if "out of sample" in t["threshold"]]
     assert oos and float(oos[0]["TPR"]) == float(youden["TPR"]) and float(oos[0]["FPR"]) == float(youden["FPR"])
+
+
+def _score_rows(success_scores, failure_scores):
+    return [{"scores": {"smd": {"max": float(v)}}, "success": ok, "halted_by_smd": False}
+            for vals, ok in ((success_scores, True), (failure_scores, False)) for v in vals]
+
+
+def test_metrics_table_known_answers():
+    # By hand: successes [1, 2, 3], failures [2, 3, 3]. Pairs (s, f) with s > f: (3, 2); ties:
+    # (2, 2), (3, 3), (3, 3) → A12 = (1 + 3/2) / 9 = 5/18, d = 2|5/18 − 1/2| = 4/9, AUC = 13/18.
+    # Cohen's d: means 8/3 and 2, sample variances 1/3 and 1, pooled (2/3 + 2) / 4 = 2/3
+    # → d = (2/3) / sqrt(2/3) = sqrt(2/3).
+    header, table = metrics_table(_score_rows([1, 2, 3], [2, 3, 3]), "max")
+    m = dict(zip(header, table[0]))
+    assert (m["method"], m["n_success"], m["n_failure"]) == ("SMD", 3, 3)
+    assert m["A12"] == pytest.approx(5 / 18) and m["d_cliff_magnitude"] == pytest.approx(4 / 9)
+    assert m["AUC_failure_positive"] == pytest.approx(13 / 18)
+    assert m["cohens_d_pooled"] == pytest.approx(np.sqrt(2 / 3))
+    # Two normal samples one SD apart (failures higher): Cohen's d → 1 and
+    # A12 = P(S > F) = Φ(−1/√2) = 0.2398; n = 1000 each, tolerances about 4 standard errors.
+    rng = np.random.default_rng(0)
+    header, table = metrics_table(_score_rows(rng.normal(0, 1, 1000), rng.normal(1, 1, 1000)), "max")
+    m = dict(zip(header, table[0]))
+    assert m["A12"] == pytest.approx(norm.cdf(-1 / np.sqrt(2)), abs=0.04)
+    assert m["d_cliff_magnitude"] == pytest.approx(2 * (0.5 - norm.cdf(-1 / np.sqrt(2))), abs=0.08)
+    assert m["cohens_d_pooled"] == pytest.approx(1.0, abs=0.2)
+    assert m["A12_lo"] < m["A12"] < m["A12_hi"]
 
 
 def test_report_refuses_a_folder_that_is_no_campaign(tmp_path, capsys):

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.stats import chisquare
 
 from reconvla_ur5.reliability import select
 
@@ -19,9 +20,47 @@ def test_modes():
     scores = np.array([0.5, 0.2, 0.9, 0.2, 0.4])
     chunk, i = select(a, scores, "cqr")
     assert i == 1 and np.array_equal(chunk, a[1])  # tie with 3 → lowest index
-    picks = [select(a, None, "random", np.random.default_rng(s))[1] for s in range(50)]
-    assert picks == [int(np.random.default_rng(s).integers(5)) for s in range(50)]
-    assert set(picks) == set(range(5))
+
+
+def test_cqr_picks_the_brute_force_argmin():
+    # Against a plain loop over the inputs: the first valid candidate with the smallest finite
+    # score (scores rounded to tenths, so ties are frequent; some chunks or scores non-finite).
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        a = rng.normal(size=(6, 2, 7))
+        s = np.round(rng.uniform(0, 1, 6), 1)
+        a[rng.random(6) < 0.2, 0, 0] = np.nan
+        s[rng.random(6) < 0.2] = rng.choice([np.nan, np.inf, -np.inf])
+        ok = [j for j in range(6) if np.isfinite(a[j]).all() and np.isfinite(s[j])]
+        if not ok:
+            continue
+        best = ok[0]
+        for j in ok:
+            if s[j] < s[best]:
+                best = j
+        chunk, i = select(a, s, "cqr")
+        assert i == best and np.array_equal(chunk, a[best])
+
+
+def _random_picks(a, n=4000, scores=None):
+    return np.array([select(a, scores, "random", np.random.default_rng(s))[1] for s in range(n)])
+
+
+def test_random_is_uniform_over_the_valid_candidates_and_ignores_scores():
+    # Over 4000 seeds each of the K candidates is picked about 1/K of the time: a chi-square
+    # test at alpha = 0.001 (deterministic seeds, so it either always passes or always fails;
+    # a pick biased by 10 points, or one candidate never picked, fails it).
+    a = _chunks()
+    picks = _random_picks(a)
+    counts = np.bincount(picks, minlength=5)
+    assert counts.size == 5 and chisquare(counts).pvalue > 1e-3, counts
+    # A seeded generator reproduces the pick, and scores play no part in it.
+    again = _random_picks(a, 200, scores=np.array([0.0, 9.0, 9.0, 9.0, 9.0]))
+    assert np.array_equal(again, picks[:200])
+    # With candidate 1 invalid: uniform over the other four, 1 never.
+    a[1, 0, 0] = np.inf
+    counts = np.bincount(_random_picks(a), minlength=5)
+    assert counts[1] == 0 and chisquare(counts[[0, 2, 3, 4]]).pvalue > 1e-3, counts
 
 
 def test_chunk_is_a_copy():
