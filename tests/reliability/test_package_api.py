@@ -1,0 +1,29 @@
+"""The package's lazy re-exports (PEP 562): each public name is the sub-module's own object."""
+
+import importlib
+
+import pytest
+
+import reconvla_ur5.reliability as reliability
+
+# Where each public name lives, stated here independently of the package's own table.
+HOME = {"CQR": "cqr", "VARIANTS": "cqr", "conformal_rank": "cqr", "features": "cqr", "variant_target": "cqr",
+        "MODES": "selection", "select": "selection", "SMD": "smd", "YoudenCurve": "smd", "YoudenResult": "smd",
+        "smd_threshold_quantile": "smd", "youden_threshold": "smd", "split_by_episode": "split"}
+
+
+@pytest.mark.parametrize("name", sorted(HOME))
+def test_each_export_is_the_submodules_object(name):
+    module = importlib.import_module(f"reconvla_ur5.reliability.{HOME[name]}")
+    assert getattr(reliability, name) is getattr(module, name)
+    assert name in reliability.__all__ and name in dir(reliability)
+
+
+@pytest.mark.parametrize("name", ["baselines", "metrics"])
+def test_submodules_are_reachable_as_attributes(name):
+    assert getattr(reliability, name) is importlib.import_module(f"reconvla_ur5.reliability.{name}")
+
+
+def test_an_unknown_name_is_an_attribute_error_naming_it():
+    with pytest.raises(AttributeError, match=r"'reconvla_ur5\.reliability' has no attribute 'nonesuch'"):
+        reliability.nonesuch  # noqa: B018
