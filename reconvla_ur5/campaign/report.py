@@ -466,14 +466,6 @@ def plot_smd_traces(rows: list[dict], threshold: float | None, path: Path) -> bo
 def _render(header, table) -> tuple[str, str]:
     def cell(name, v):
         if isinstance(v, float):  # p-values span orders of magnitude: two significant digits
-            return f"{v:.2g}" if "fisher_p" in name and math.isfinite(v) else _fmt(v)
-        return "n/a" if v is None else v
-    return _md_table(header, [[cell(h, v) for h, v in zip(header, r)] for r in table]), _csv(header, table)
-
-
-def _render(header, table) -> tuple[str, str]:
-    def cell(name, v):
-        if isinstance(v, float):  # p-values span orders of magnitude: two significant digits
             return f"{v:.2g}" if name.endswith("_p") or "_p_" in name else _fmt(v)
         return "n/a" if v is None else v
     return _md_table(header, [[cell(h, v) for h, v in zip(header, r)] for r in table]), _csv(header, table)
