@@ -4,7 +4,7 @@ import importlib
 
 import pytest
 
-import reconvla_ur5.reliability as reliability
+from reconvla_ur5 import reliability
 
 # Where each public name lives, stated here independently of the package's own table.
 HOME = {"CQR": "cqr", "VARIANTS": "cqr", "conformal_rank": "cqr", "features": "cqr", "variant_target": "cqr",
