@@ -4,6 +4,10 @@
 ::
 
     reconvla-ur5 twin-server --host 127.0.0.2 --series cb --gripper
+    reconvla-ur5 twin-server --host 127.0.0.2 --config configs/sim.toml   # the sim cell's safety
+
+A factory-default UR5's safety configuration unless ``--config`` / ``--safety-config`` ask for
+another (:mod:`reconvla_ur5.twin.server.safety_config`).
 """
 
 from __future__ import annotations
@@ -36,6 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--gripper", action="store_true",
                         help="also serve the twin's gripper as the Robotiq URCap socket on 63352 (the ur5 "
                              "backend of `reconvla-ur5 run` connects to it)")
+    parser.add_argument("--config", metavar="CELL.toml",
+                        help="a twin cell's configuration (e.g. configs/sim.toml): enforce that cell's controller "
+                             "safety (its TCP box) instead of a factory-default UR5's")
+    parser.add_argument("--safety-config", metavar="FILE.toml",
+                        help="a safety configuration (joint limits, TCP box, planes, force limit; "
+                             "docs/twin-server.md) whose keys override the factory defaults, or --config's")
     parser.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
     return parser
 
@@ -48,18 +58,23 @@ def main(argv: list[str]) -> int:
         print(f"twin-server: --unlock-delay-s must be in [0, 3600) s, got {args.unlock_delay_s}", file=sys.stderr)
         return 2
     from reconvla_ur5.twin.server.net import loopback_host
+    from reconvla_ur5.twin.server.safety_config import resolve_safety
     from reconvla_ur5.twin.server.server import TwinServer
     from reconvla_ur5.twin.twin import Twin
 
     try:
         loopback_host(args.host)
+        safety = resolve_safety(args.config, args.safety_config)
     except ValueError as exc:
         print(f"twin-server: {exc}", file=sys.stderr)
         return 2
+    asked = [f"cell safety of {args.config}" if args.config else "",
+             f"safety from {args.safety_config}" if args.safety_config else ""]
+    safety_text = " + ".join(filter(None, asked)) or "factory-default safety"
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    with Twin(clock="wall", control_rate_hz=ur5.CONTROL_RATE_HZ[args.series]) as twin:
+    with Twin(clock="wall", control_rate_hz=ur5.CONTROL_RATE_HZ[args.series], limits=safety) as twin:
         try:
             server = TwinServer(twin, host=args.host, series=args.series, unlock_delay_s=args.unlock_delay_s,
                                 remote_control=not args.local_control, gripper=args.gripper)
@@ -69,7 +84,7 @@ def main(argv: list[str]) -> int:
         with server:
             gripper = ", gripper 63352" if args.gripper else ""
             print(f"{READY_LINE} on {args.host}: RTDE 30004, dashboard 29999, script 30003{gripper} "
-                  f"({args.series}-series, {server.box.rate_hz:.0f} Hz)", flush=True)
+                  f"({args.series}-series, {server.box.rate_hz:.0f} Hz, {safety_text})", flush=True)
             while not stop.wait(0.5):
                 pass
     return 0

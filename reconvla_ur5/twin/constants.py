@@ -78,8 +78,12 @@ CONTACT_FORCE_LIMIT_N = 120.0
 CONTACT_FORCE_FILTER_S = 0.01
 # Joint position limits as in the URDF (±2π, elbow ±π); ProtectiveStopLimits may narrow them.
 URDF_JOINT_LIMIT_RAD = (2 * np.pi, 2 * np.pi, np.pi, 2 * np.pi, 2 * np.pi, 2 * np.pi)
-# Joint speed above which a Cartesian command counts as a singularity (rad/s).
+# Joint speed above which a Cartesian command counts as a singularity (rad/s): the joints' own
+# maximum (≈180°/s), below a factory-default safety configuration's joint speed limit (191°/s).
 JOINT_SPEED_LIMIT_RADPS = (3.15, 3.15, 3.15, 3.2, 3.2, 3.2)
+# A factory-default UR5's safety configuration (what ``twin-server`` enforces unless asked for a
+# cell's): PolyScope's default force limit, no TCP box or planes, the joint limits above.
+FACTORY_FORCE_LIMIT_N = 150.0
 # What the emulated controller answers to "PolyscopeVersion", per series (the in-process
 # backend and the dashboard server alike), and the version in it as RTDE reports it
 # (ur_rtde picks its stream rate from the major: 3 CB, 5 e-series).

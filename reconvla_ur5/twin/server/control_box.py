@@ -143,10 +143,13 @@ class ControlBox:
 
     def can_run_program(self) -> tuple[bool, str]:
         """Whether a program may start now, and why not."""
+        if self.twin.emergency_stopped():
+            return False, "robot is in an emergency stop"
+        if self.twin.protective_stopped():
+            return False, (f"robot is in a protective stop ({self.twin.protective_stop_reason()}); "
+                           "unlock it on the dashboard first")
         if self.twin.robot_mode() != I.ROBOT_MODE_RUNNING:
             return False, "robot is not running (power on and release the brakes)"
-        if self.twin.protective_stopped() or self.twin.emergency_stopped():
-            return False, "robot is in a protective or emergency stop"
         return True, ""
 
     def run_control_script(self, offset: int) -> bool:
@@ -207,12 +210,18 @@ class ControlBox:
             return recipe_id, types
 
     def setup_outputs(self, session: Session, names: list[str], frequency_hz: float) -> tuple[int, list[str]]:
+        """An output recipe: ``(id, types)``; id 0 (not accepted) for an unknown name, a frequency
+        above the controller's rate, or a data package larger than an RTDE frame can hold."""
         types = [P.OUTPUT_TYPES.get(name, P.NOT_FOUND) for name in names]
         if P.NOT_FOUND in types or not 0 < frequency_hz <= self.rate_hz:
             return 0, types
-        recipe_id = len(session.outputs) + 1
-        session.outputs[recipe_id] = P.Recipe(recipe_id, names, types, frequency_hz)
-        return recipe_id, types
+        recipe = P.Recipe(len(session.outputs) + 1, names, types, frequency_hz)
+        if recipe.frame_bytes > P.MAX_FRAME_BYTES:
+            log.warning("%s: output recipe refused: its data package of %d bytes exceeds an RTDE frame (%d)",
+                        session.conn.peer, recipe.frame_bytes, P.MAX_FRAME_BYTES)
+            return 0, types
+        session.outputs[recipe.id] = recipe
+        return recipe.id, types
 
     def start_session(self, session: Session) -> bool:
         with self.lock:
@@ -291,6 +300,8 @@ class ControlBox:
         stopped = self.twin.protective_stopped()
         if stopped and self.protective_stop_since is None:
             self.protective_stop_since = now
+            # PolyScope's log line for it (without its C-codes); once per stop.
+            log.warning("Protective stop: %s", self.twin.protective_stop_reason())
         elif not stopped:
             self.protective_stop_since = None
         if self.runtime_state != I.RUNTIME_STATE_PLAYING:
@@ -308,17 +319,44 @@ class ControlBox:
         with self.lock:
             self.tick_count += 1
             self.refresh_safety()
-            program = self.program
-            if program is not None:
-                program.cycle()
-                if self.program is program and not program.running:
-                    self.stop_program("script ended")
-            # One cache per tick: every twin getter runs at most once, however many clients.
-            cache: dict[str, object] = {}
-            packages = [(s.conn, s.recipe.pack([get(cache) for get in s.getters]))
-                        for s in self._streams if self.tick_count % s.divisor == 0]
-        for conn, payload in packages:
-            conn.offer(P.frame(P.DATA_PACKAGE, payload))
+            self._cycle_program()
+            frames = self._due_frames()
+        for conn, data in frames:
+            conn.offer(data)
+
+    def _cycle_program(self) -> None:
+        program = self.program
+        if program is None:
+            return
+        try:
+            program.cycle()
+        except Exception:  # a failing command ends the program, not the tick every client's stream needs
+            log.exception("control script: runtime error")
+            program.halt("runtime error")
+        if self.program is program and not program.running:
+            self.stop_program("script ended")
+
+    def _due_frames(self) -> list[tuple[Connection, bytes]]:
+        """The data package frames of the streams due this tick. A stream that fails closes its
+        own connection; the others' packages go out as usual."""
+        cache: dict[str, object] = {}  # one per tick: every twin getter runs once, however many clients
+        frames, failed = [], []
+        for stream in self._streams:
+            if self.tick_count % stream.divisor:
+                continue
+            try:
+                payload = stream.recipe.pack([get(cache) for get in stream.getters])
+                frames.append((stream.conn, P.frame(P.DATA_PACKAGE, payload)))
+            except Exception:
+                log.exception("%s: output recipe %d failed; closing that connection", stream.conn.peer,
+                              stream.recipe.id)
+                failed.append(stream.conn)
+        if failed:
+            self._streams = [s for s in self._streams if s.conn not in failed]
+            frames = [(conn, data) for conn, data in frames if conn not in failed]
+            for conn in failed:
+                conn.close()
+        return frames
 
     def values(self, names) -> dict[str, object]:
         """Current values of the named output variables, as the next data package holds them."""

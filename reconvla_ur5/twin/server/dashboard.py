@@ -50,7 +50,7 @@ class DashboardServer:
                 return f"Robotmode: {ROBOT_MODE_NAMES.get(twin.robot_mode(), 'NO_CONTROLLER')}"
             if low == "safetymode":
                 return f"Safetymode: {SAFETY_MODE_NAMES.get(twin.safety_mode(), 'UNDEFINED_SAFETY_MODE')}"
-            if low == "safetystatus" and e_series:
+            if low == "safetystatus":  # e-series 5.4+ and CB3 3.11+: both emulated versions have it
                 return f"Safetystatus: {SAFETY_MODE_NAMES.get(twin.safety_mode(), 'UNDEFINED_SAFETY_MODE')}"
             if low == "power on":
                 twin.power_on()

@@ -130,6 +130,7 @@ class Recipe:
         self.types = types
         self.frequency_hz = frequency_hz
         self.struct = struct.Struct(">" + "".join(TYPE_FORMATS[t] for t in types))
+        self.frame_bytes = HEADER.size + 1 + self.struct.size  # one data package: header, id, values
 
     def pack(self, values: list) -> bytes:
         """The payload of a data package: recipe id, then the values in recipe order."""

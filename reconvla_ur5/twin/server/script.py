@@ -223,7 +223,7 @@ class ControlScript:
         elif cmd == R.IS_STEADY:
             self._set_out_int(1, int(twin.is_steady()))
         elif cmd == R.IS_POSE_WITHIN_SAFETY_LIMITS:
-            self._set_out_int(1, int(twin.inverse_kinematics(self._in_vec6(0), None) is not None))
+            self._set_out_int(1, int(twin.pose_within_limits(self._in_vec6(0))))
         elif cmd == R.IS_JOINTS_WITHIN_SAFETY_LIMITS:
             self._set_out_int(1, int(twin.joints_within_limits(self._in_vec6(0))))
         elif cmd == R.PROTECTIVE_STOP:

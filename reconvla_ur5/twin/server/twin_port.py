@@ -19,8 +19,6 @@ from scipy.spatial.transform import Rotation
 from reconvla_ur5.robot.interface import RUNTIME_STATE_PLAYING
 
 ZERO6 = [0.0] * 6
-# The URDF's limits (robot/ur5.py): ±2π on every joint but the elbow, ±π there.
-JOINT_LIMITS_RAD = np.array([2 * math.pi, 2 * math.pi, math.pi, 2 * math.pi, 2 * math.pi, 2 * math.pi])
 # A synchronous move is "done" once the trajectory has ended and the arm has settled, or
 # this long after the trajectory ended (the real movel returns when the target is reached).
 SETTLE_TIMEOUT_S = 1.0
@@ -78,6 +76,11 @@ class TwinPort:
 
     def emergency_stopped(self) -> bool:
         return bool(self.receive.isEmergencyStopped())
+
+    def protective_stop_reason(self) -> str:
+        """The cause of the last protective stop, as the twin's controller named it."""
+        with self.twin.lock:
+            return self.twin.controller.protective_stop_reason
 
     def is_steady(self) -> bool:
         return bool(self.control.isSteady())
@@ -212,5 +215,13 @@ class TwinPort:
         return self.target_tcp_pose()
 
     def joints_within_limits(self, q) -> bool:
+        """Inside the joint limits the twin's controller enforces (its safety configuration)."""
         q = _finite6(q)
-        return q is not None and bool(np.all(np.abs(q) <= JOINT_LIMITS_RAD))
+        return q is not None and self.twin.controller.limits.joint_violation_rad(np.asarray(q)) == 0.0
+
+    def pose_within_limits(self, pose) -> bool:
+        """Reachable within the joint limits, with the TCP inside the safety boundary."""
+        q = self.inverse_kinematics(pose, None)
+        limits = self.twin.controller.limits
+        return (q is not None and self.joints_within_limits(q)
+                and limits.boundary_violation_m(np.asarray(pose[:3], float)) == 0.0)
