@@ -27,3 +27,23 @@ def test_submodules_are_reachable_as_attributes(name):
 def test_an_unknown_name_is_an_attribute_error_naming_it():
     with pytest.raises(AttributeError, match=r"'reconvla_ur5\.reliability' has no attribute 'nonesuch'"):
         reliability.nonesuch  # noqa: B018
+
+
+def test_a_cached_export_stays_the_object():  # the first access caches it in the package's globals
+    assert reliability.youden_threshold is reliability.youden_threshold
+    assert vars(reliability)["youden_threshold"] is importlib.import_module("reconvla_ur5.reliability.smd").youden_threshold
+
+
+def test_dir_lists_the_exports_and_the_modules_own_names():
+    assert set(reliability.__all__) | {"__getattr__", "__name__"} <= set(dir(reliability))
+
+
+def test_a_submodule_loads_on_first_attribute_access():
+    """In a fresh interpreter nothing has imported ``metrics`` yet: the attribute access must."""
+    import subprocess
+    import sys
+
+    code = ("import sys, reconvla_ur5.reliability as r; assert 'reconvla_ur5.reliability.metrics' not in sys.modules; "
+            "m = r.metrics; assert m is sys.modules['reconvla_ur5.reliability.metrics'], m; print(m.__name__)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert out.returncode == 0 and out.stdout.strip() == "reconvla_ur5.reliability.metrics", out.stderr
