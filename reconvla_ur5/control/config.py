@@ -17,7 +17,10 @@ Sections (every key optional; defaults are the dataclasses below)::
                    on the twin the cameras are its renderers, named by ``[loop] cameras``.
 
 Relative paths are resolved against the folder of the file that names them. Bad input gets
-a one-line ``ValueError`` naming the file, section and key.
+a one-line ``ValueError`` naming the file, section and key. Numbers must be finite; beyond
+their types, the physical bounds are: ``[reliability] k`` ≤ :data:`MAX_K`; the workspace box
+and ``[safety.envelope] max_radius_m`` within :data:`MAX_REACH_M` of the base; ``max_step_m``
+≤ :data:`MAX_TCP_SPEED_M_S` × ``decision_dt_s``; ``max_step_rad`` ≤ π; at least one camera.
 """
 
 from __future__ import annotations
@@ -38,6 +41,15 @@ ROBOT_KINDS = ("twin", "ur5")
 POLICY_KINDS = ("compact", "pi0", "remote")
 ON_HALT = ("abort", "wait")
 DEFAULT_CONFIG = REPO_ROOT / "configs" / "sim.toml"
+# Candidates per decision: K are sampled in one batch, and its time grows with K; the paper
+# and every shipped config use 10, and the panel offers up to this.
+MAX_K = 64
+# The UR5 reaches 0.85 m from its shoulder (0.089 m above the base); with a tool of up to
+# ~0.25 m nothing the TCP can reach lies farther than this from the base origin.
+MAX_REACH_M = 1.2
+# UR's data sheet gives a UR5's typical tool speed as 1 m/s; a step clamp above what one
+# action's time allows at that speed clamps nothing a policy should ask for.
+MAX_TCP_SPEED_M_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -150,39 +162,84 @@ class LoopConfig:
             raise ValueError(f"{where}: [robot] host: the ur5 backend needs the controller's IP address")
         if self.policy.kind not in POLICY_KINDS:
             raise ValueError(f"{where}: [policy] kind: expected one of {POLICY_KINDS}, got {self.policy.kind!r}")
-        p = self.policy
-        if p.kind == "remote":
-            if not (isinstance(p.port, int) and not isinstance(p.port, bool) and 0 < p.port < 65536):
-                raise ValueError(f"{where}: [policy] port: expected 1..65535, got {p.port!r}")
-            for name in ("timeout_s", "connect_timeout_s"):
-                value = getattr(p, name)
-                if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                    raise ValueError(f"{where}: [policy] {name}: expected a positive number of seconds, got {value!r}")
-            if not p.timeout_s < self.loop.decision_timeout_s:
-                raise ValueError(f"{where}: [policy] timeout_s ({p.timeout_s} s) must be below [loop] decision_timeout_s "
-                                 f"({self.loop.decision_timeout_s} s), or the watchdog halts before a late reply holds")
-            if not (isinstance(p.latent_steps, int) and not isinstance(p.latent_steps, bool) and p.latent_steps >= 1):
-                raise ValueError(f"{where}: [policy] latent_steps: expected a positive integer, got {p.latent_steps!r}")
-        r = self.reliability
-        if r.mode not in SELECTION_MODES:
-            raise ValueError(f"{where}: [reliability] mode: expected one of {SELECTION_MODES}, got {r.mode!r}")
-        if not (isinstance(r.k, int) and r.k >= 1):
-            raise ValueError(f"{where}: [reliability] k: expected a positive integer, got {r.k!r}")
-        if r.smd_threshold is not None and not (math.isfinite(r.smd_threshold) and r.smd_threshold > 0):
-            raise ValueError(f"{where}: [reliability] smd_threshold: expected a positive number, got {r.smd_threshold!r}")
         t = self.loop
         if t.on_halt not in ON_HALT:
             raise ValueError(f"{where}: [loop] on_halt: expected one of {ON_HALT}, got {t.on_halt!r}")
         for name in ("decision_dt_s", "max_frame_age_s", "decision_timeout_s"):
-            if not getattr(t, name) > 0:
-                raise ValueError(f"{where}: [loop] {name}: expected a positive number of seconds, got {getattr(t, name)!r}")
-        if not (isinstance(t.max_hold_steps, int) and t.max_hold_steps >= 1):
-            raise ValueError(f"{where}: [loop] max_hold_steps: expected a positive integer, got {t.max_hold_steps!r}")
-        if not (isinstance(t.actions_per_decision, int) and t.actions_per_decision >= 1):
-            raise ValueError(f"{where}: [loop] actions_per_decision: expected a positive integer, "
-                             f"got {t.actions_per_decision!r}")
+            _check_number(where, "loop", name, getattr(t, name), 0.0, low_open=True, unit="s")
+        _check_number(where, "loop", "halt_timeout_s", t.halt_timeout_s, 0.0, unit="s (0: forever)")
+        for name in ("max_hold_steps", "actions_per_decision"):
+            _check_number(where, "loop", name, getattr(t, name), 1, integer=True)
+        # Every policy here reads images; without a camera each decision is a policy error.
+        if not t.cameras or len(set(t.cameras)) != len(t.cameras):
+            raise ValueError(f"{where}: [loop] cameras: expected distinct camera names, at least one "
+                             f"(e.g. {list(CAMERAS)}), got {list(t.cameras)}")
+        p = self.policy
+        if p.kind == "remote":
+            _check_number(where, "policy", "port", p.port, 1, 65535, integer=True)
+            for name in ("timeout_s", "connect_timeout_s"):
+                _check_number(where, "policy", name, getattr(p, name), 0.0, low_open=True, unit="s")
+            if not p.timeout_s < t.decision_timeout_s:
+                raise ValueError(f"{where}: [policy] timeout_s ({p.timeout_s} s) must be below [loop] decision_timeout_s "
+                                 f"({t.decision_timeout_s} s), or the watchdog halts before a late reply holds")
+            _check_number(where, "policy", "latent_steps", p.latent_steps, 1, integer=True)
+        r = self.reliability
+        if r.mode not in SELECTION_MODES:
+            raise ValueError(f"{where}: [reliability] mode: expected one of {SELECTION_MODES}, got {r.mode!r}")
+        _check_number(where, "reliability", "k", r.k, 1, MAX_K, integer=True)
+        if r.smd_threshold is not None:
+            _check_number(where, "reliability", "smd_threshold", r.smd_threshold, 0.0, low_open=True)
+        s = self.safety
+        _check_number(where, "safety", "max_step_m", s.max_step_m, 0.0, MAX_TCP_SPEED_M_S * t.decision_dt_s,
+                      low_open=True, unit=f"m (the UR5's {MAX_TCP_SPEED_M_S:g} m/s tool speed × [loop] decision_dt_s)")
+        _check_number(where, "safety", "max_step_rad", s.max_step_rad, 0.0, math.pi, low_open=True, unit="rad")
+        for value in (*s.workspace_min_m, *s.workspace_max_m):
+            _check_number(where, "safety", "workspace_min_m/max_m", value, -MAX_REACH_M, MAX_REACH_M,
+                          unit="m (the UR5's reach from the base)")
+        _check_number(where, "safety.envelope", "max_radius_m", s.envelope.max_radius_m, 0.0, MAX_REACH_M,
+                      low_open=True, unit="m (the UR5's reach from the base)")
         if len(self.kinematics.tcp_offset) != 6:
             raise ValueError(f"{where}: [kinematics] tcp_offset: expected 6 numbers [x, y, z, rx, ry, rz]")
+        for value in self.kinematics.tcp_offset:
+            _check_number(where, "kinematics", "tcp_offset", value, -math.inf)
+
+
+def _check_number(where: str, section: str, key: str, value, low: float, high: float = math.inf, *,
+                  integer: bool = False, low_open: bool = False, unit: str = "") -> None:
+    """One-line ``ValueError`` naming the key unless ``value`` is a finite number (an integer
+    when ``integer``; never a bool) from ``low`` (excluded when ``low_open``) to ``high``."""
+    number = isinstance(value, int if integer else (int, float)) and not isinstance(value, bool)
+    if number and math.isfinite(value) and (value > low if low_open else value >= low) and value <= high:
+        return
+    if high < math.inf:
+        bounds = f" in {'(' if low_open else '['}{low:g}, {high:g}]"
+    else:
+        bounds = f" {'>' if low_open else '>='} {low:g}" if low > -math.inf else ""
+    raise ValueError(f"{where}: [{section}] {key}: expected {'an integer' if integer else 'a finite number'}"
+                     f"{bounds}{' ' + unit if unit else ''}, got {value!r}")
+
+
+# The Python type of a raw TOML value that may fill a field annotated with each name.
+_TOML_SCALARS = {"str": (str,), "int": (int,), "float": (int, float), "bool": (bool,), "Path": (str,),
+                 "None": (type(None),)}
+
+
+def _fits(annotation: str, value) -> bool:
+    """Whether a raw TOML value fits a field's annotation (``float | None``, ``tuple[str, ...]``,
+    ``tuple[float, float, float]``); a bool is no number. Nested tables are checked by
+    :func:`_build` of their own class."""
+    for option in annotation.split(" | "):
+        if option.startswith("tuple["):
+            items = [a.strip() for a in option[len("tuple["):-1].split(",")]
+            fits = isinstance(value, list) and (
+                all(_fits(items[0], v) for v in value) if items[-1] == "..."
+                else len(value) == len(items) and all(_fits(a, v) for a, v in zip(items, value, strict=True)))
+        else:
+            scalar = _TOML_SCALARS.get(option)
+            fits = scalar is None or (isinstance(value, scalar) and (option == "bool" or not isinstance(value, bool)))
+        if fits:
+            return True
+    return False
 
 
 _PATH_KEYS = {("policy", "checkpoint"), ("reliability", "cqr"), ("reliability", "smd")}
@@ -197,6 +254,8 @@ def _build(cls, values: dict, where: str, section: str, base_dir: Path):
         raise ValueError(f"{where}: [{section}] unknown key(s) {unknown}; expected some of {sorted(known)}")
     kwargs = {}
     for key, value in values.items():
+        if not _fits(known[key].type, value):
+            raise ValueError(f"{where}: [{section}] {key}: expected {known[key].type}, got {value!r}")
         if (section, key) in _PATH_KEYS and value is not None:
             value = (base_dir / value).resolve()
         elif isinstance(value, list):
@@ -224,8 +283,11 @@ def load_config(path: str | Path = DEFAULT_CONFIG) -> LoopConfig:
         raise ValueError(f"{path}: unknown section(s) {unknown}; expected some of {sorted(_SECTIONS) + ['cameras']}")
     base_dir = path.resolve().parent
     kwargs = {name: _build(cls, data.get(name, {}), str(path), name, base_dir) for name, cls in _SECTIONS.items()}
+    tables = data.get("cameras", {})
+    if not isinstance(tables, dict):
+        raise ValueError(f"{path}: [cameras] must be a table of [cameras.NAME] tables")
     cameras = {}
-    for name, values in data.get("cameras", {}).items():
+    for name, values in tables.items():
         if isinstance(values, dict) and isinstance(values.get("source"), str) and not values["source"].startswith("/dev/"):
             values = {**values, "source": str((base_dir / values["source"]).resolve())}
         cameras[name] = _build(CameraConfig, values, str(path), f"cameras.{name}", base_dir)

@@ -9,8 +9,8 @@
 
 The run's own ``--host`` is the UR controller's address, so the panel's bind is
 ``--panel-host`` (loopback by default). Any other address requires ``--panel-token``: the
-command refuses to start, binding nothing, without one. Browsers without the token watch;
-their commands are refused.
+command refuses to start, binding nothing, without one. A token given is required on any
+bind: browsers without it watch; their commands are refused.
 """
 
 from __future__ import annotations
@@ -32,7 +32,8 @@ def add_panel_arguments(parser: argparse.ArgumentParser, *, labels: bool = True)
     g.add_argument("--panel-host", default="127.0.0.1",
                    help="panel bind address (default loopback; anything else requires --panel-token)")
     g.add_argument("--panel-port", type=int, default=8080, help="panel port (0: any free port)")
-    g.add_argument("--panel-token", help="operator token (>= 8 characters): required for controls off loopback")
+    g.add_argument("--panel-token", help="operator token (>= 8 characters) that controls need, on any bind; "
+                                         "required off loopback")
     g.add_argument("--panel-autostart", action="store_true", help="start the run at once instead of waiting for Start")
     if labels:
         g.add_argument("--label-trials", action="store_true",

@@ -113,9 +113,10 @@ class _ClientControls:
             self.task = gui.add_dropdown("Task", ch.tasks, initial_value=s.task, **hidden)
             self.condition = gui.add_dropdown("Condition", ch.conditions, initial_value=s.condition, **hidden)
             self.mode = gui.add_dropdown("Mode", ch.modes, initial_value=s.mode, **hidden)
-            self.k = gui.add_number("K", initial_value=s.k, min=1, max=64, step=1, **hidden)
-            self.episodes = gui.add_number("Episodes", initial_value=s.episodes, min=1, max=1000, step=1, **hidden)
-            self.seed = gui.add_number("Seed", initial_value=s.seed, min=0, max=2**31 - 1, step=1, **hidden)
+            self.k = gui.add_number("K", initial_value=s.k, min=1, max=page.options.max_k, step=1, **hidden)
+            self.episodes = gui.add_number("Episodes", initial_value=s.episodes, min=1, max=p.MAX_EPISODES, step=1,
+                                           **hidden)
+            self.seed = gui.add_number("Seed", initial_value=s.seed, min=0, max=p.MAX_SEED, step=1, **hidden)
             self.start = gui.add_button("Start", color="green", hint="run the episodes set above")
         with page._label_tab:
             self.label_for = gui.add_markdown("No trial yet.")

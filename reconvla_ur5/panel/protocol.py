@@ -20,6 +20,10 @@ START, UNLOCK, LABEL = "start", "unlock", "label"
 ACTIONS = (START, HALT, PAUSE, RESUME, ABORT, UNLOCK, LABEL)
 # What the page reports about itself (page → robot).
 READY, FAILED, CLIENTS, REFUSED = "_ready", "_failed", "_clients", "_refused"
+# What one Start may run (docs/operator-guide.md): a longer series is a campaign. K's maximum
+# is the configuration's (``control.config.MAX_K``, in ``PageOptions.max_k``).
+MAX_EPISODES = 1000
+MAX_SEED = 2**31 - 1
 
 
 @dataclass(frozen=True)
@@ -45,7 +49,7 @@ class Choices:
 
 @dataclass(frozen=True)
 class PageOptions:
-    """How the page process serves: bind, token, which controls, title."""
+    """How the page process serves: bind, token, which controls (K up to ``max_k``), title."""
 
     host: str
     port: int
@@ -55,6 +59,7 @@ class PageOptions:
     choices: Choices
     run_controls: bool
     title: str
+    max_k: int
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ import time
 from collections import deque
 from typing import Callable
 
+from reconvla_ur5.control.config import MAX_K
 from reconvla_ur5.control.operator import LoopStatus, OperatorChannel, Request, SceneView, Trial, TrialView
 from reconvla_ur5.panel import protocol as p
 from reconvla_ur5.panel.feed import PanelFeed
@@ -45,9 +46,10 @@ class Panel:
     """The operator panel over one :class:`OperatorChannel`.
 
     ``start_run(settings)`` runs the episodes a Start asks for (on a worker thread; it
-    returns when they are done). ``host``/``port``: the page's bind (loopback by default; any
-    other address needs ``token``; port 0 takes a free one). ``require_token`` forces the
-    token on a loopback bind too. ``label_trials`` makes ``run`` wait for an outcome label
+    returns when they are done), after :func:`check_settings`. ``host``/``port``: the page's
+    bind (loopback by default; any other address needs ``token``; port 0 takes a free one).
+    A ``token`` given is required for controls whatever the bind; ``require_token`` False
+    waives it on loopback. ``label_trials`` makes ``run`` wait for an outcome label
     after each trial (real arm). ``run_controls`` False hides task/condition/mode/K/episodes/
     seed (a campaign's spec sets them). ``refusals`` lists ``(action, why)`` of every refused
     or failed command, newest last.
@@ -58,14 +60,19 @@ class Panel:
                  host: str = "127.0.0.1", port: int = 8080, token: str | None = None,
                  require_token: bool | None = None, label_trials: bool = False, update_hz: float = 5.0,
                  run_controls: bool = True, title: str = "reconvla-ur5 operator panel"):
+        if require_token is None and token is not None:
+            # An operator who set a token means it: on loopback too, or any local process
+            # could command the arm (the policy server also requires a token it was given).
+            require_token = True
         self.require_token = require_token_for(host, token, require_token)  # refuses before binding
+        self.choices = choices or Choices((settings.task,), (settings.condition,))
+        check_settings(settings, self.choices)
         if not update_hz > 0:
             raise ValueError(f"panel update_hz: expected a positive rate, got {update_hz!r}")
         self.channel, self.host = channel, host
-        self.choices = choices or Choices((settings.task,), (settings.condition,))
         self.options = p.PageOptions(host=host, port=port, token=token, require_token=self.require_token,
                                      settings=settings, choices=self.choices, run_controls=run_controls,
-                                     title=title)
+                                     title=title, max_k=MAX_K)
         self.start_run, self.label_trials, self.update_hz = start_run, label_trials, update_hz
         channel.label_trials = label_trials
         self.feed = PanelFeed(channel)
@@ -212,8 +219,7 @@ class Panel:
             return "Resumed", f"after {ch.halt_reason}"
         if what == p.START:
             settings = cmd.payload["settings"]
-            if settings.mode not in self.choices.modes or settings.k < 1 or settings.episodes < 1:
-                raise ValueError(f"settings: mode must be one of {self.choices.modes}, K and episodes >= 1")
+            check_settings(settings, self.choices)
             self.start_run_now(settings)
             return "Started", f"{settings.task} / {settings.condition} / {settings.mode} (K={settings.k})"
         if what == p.UNLOCK:
@@ -318,6 +324,19 @@ class Panel:
         if trial.index + 1 >= trial.total:
             return None
         return "the twin lays out the next scene itself" if on_twin else setup_instruction(trial.task, trial.seed + 1)
+
+
+def check_settings(s: RunSettings, choices: Choices) -> None:
+    """Refuse settings no control offers, naming the first wrong one (``ValueError``): viser
+    bounds its widgets in the browser only, so a client can send anything."""
+    for name, value, options in (("task", s.task, choices.tasks), ("condition", s.condition, choices.conditions),
+                                 ("mode", s.mode, choices.modes)):
+        if value not in options:
+            raise ValueError(f"{name}: expected one of {list(options)}, got {value!r}")
+    for name, value, low, high in (("K", s.k, 1, MAX_K), ("episodes", s.episodes, 1, p.MAX_EPISODES),
+                                   ("seed", s.seed, 0, p.MAX_SEED)):
+        if not (isinstance(value, int) and not isinstance(value, bool) and low <= value <= high):
+            raise ValueError(f"{name}: expected an integer in {low}..{high}, got {value!r}")
 
 
 def setup_instruction(task_name: str, seed: int) -> str:

@@ -21,7 +21,7 @@ def load_checkpoint(folder: Path):
                                 f"train one with `reconvla-ur5 train-policy` or pass --policy")
     try:
         fmt = json.loads(cfg.read_text()).get("format")
-    except (json.JSONDecodeError, AttributeError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as exc:
         raise ValueError(f"{cfg}: not a JSON object ({exc})") from None
     if fmt == CHECKPOINT_FORMAT:
         return CompactFlowPolicy.from_checkpoint(folder)

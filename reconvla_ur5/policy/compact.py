@@ -44,6 +44,7 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -78,13 +79,29 @@ class CompactFlowConfig:
     state_dim: int = STATE_DIM
 
     def __post_init__(self):
+        # Sizes from a checkpoint's config.json: a zero or a string here would only fail later
+        # as a ZeroDivisionError or a shape error deep in the network.
+        sizes = {name: getattr(self, name) for name in ("image_size", "chunk_size", "width", "expert_layers",
+                                                         "heads", "mlp_ratio", "vocab_buckets", "max_words",
+                                                         "num_steps")}
+        sizes.update({f"conv_channels[{i}]": c for i, c in enumerate(self.conv_channels)})
+        for name, value in sizes.items():
+            least = 2 if name == "vocab_buckets" else 1  # bucket 0 pads: words need one more
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= least):
+                raise ValueError(f"{name}: expected an integer >= {least}, got {value!r}")
+        if (self.action_dim, self.state_dim) != (ACTION_DIM, STATE_DIM):
+            raise ValueError(f"action_dim/state_dim: this application's are {ACTION_DIM}/{STATE_DIM}, "
+                             f"got {self.action_dim}/{self.state_dim}")
+        if self.grip_threshold is not None and not (isinstance(self.grip_threshold, (int, float))
+                                                    and 0.0 < self.grip_threshold < 1.0):
+            raise ValueError(f"grip_threshold: expected null or a number in (0, 1), got {self.grip_threshold!r}")
         if self.width % self.heads:
-            raise ValueError(f"config: width {self.width} must be a multiple of heads {self.heads}")
+            raise ValueError(f"width {self.width} must be a multiple of heads {self.heads}")
         if self.image_size % (2 ** len(self.conv_channels)):
-            raise ValueError(f"config: image_size {self.image_size} must be divisible by "
+            raise ValueError(f"image_size {self.image_size} must be divisible by "
                              f"2**len(conv_channels) = {2 ** len(self.conv_channels)}")
-        if not self.cameras:
-            raise ValueError("config: cameras must name at least one camera")
+        if not (self.cameras and all(isinstance(c, str) and c for c in self.cameras)):
+            raise ValueError(f"cameras: expected at least one camera name, got {list(self.cameras)!r}")
 
     @property
     def tokens_per_camera(self) -> int:
@@ -104,8 +121,13 @@ class CompactFlowConfig:
         kwargs = dict(data)
         for name in ("cameras", "conv_channels"):
             if name in kwargs:
+                if not isinstance(kwargs[name], list):
+                    raise ValueError(f"{source}: {name}: expected a list, got {kwargs[name]!r}")
                 kwargs[name] = tuple(kwargs[name])
-        return cls(**kwargs)
+        try:
+            return cls(**kwargs)
+        except ValueError as err:
+            raise ValueError(f"{source}: {err}") from None
 
 
 # ── Pre-processing shared by training and inference ──────────────────────
@@ -737,7 +759,7 @@ class CompactFlowPolicy:
         cfg_path = folder / CONFIG_FILE
         try:
             data = json.loads(cfg_path.read_text())
-        except json.JSONDecodeError as err:
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise ValueError(f"{cfg_path}: not valid JSON ({err})") from None
         if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{cfg_path}: field 'format' must be {CHECKPOINT_FORMAT!r}")
@@ -747,21 +769,30 @@ class CompactFlowPolicy:
             config = CompactFlowConfig.from_json(data["model"], source=f"{cfg_path} 'model'")
         except TypeError as err:
             raise ValueError(f"{cfg_path} 'model': {err}") from None
-        tensors = load_file(str(folder / WEIGHTS_FILE))
+        weights_path = folder / WEIGHTS_FILE
+        try:
+            tensors = load_file(str(weights_path))
+        except (SafetensorError, OSError) as err:  # truncated, or not safetensors at all
+            raise ValueError(f"{weights_path}: not a readable safetensors file ({err})") from None
+        bad = sorted(k for k, v in tensors.items() if not torch.isfinite(v).all())
+        if bad:
+            raise ValueError(f"{weights_path}: tensor(s) {bad[:5]} hold NaN or infinite values")
         policy = cls(config, num_threads=num_threads, fast=fast)
         norm_keys = set(policy.normalizer.tensors())
         missing = sorted(norm_keys - set(tensors))
         if missing:
-            raise ValueError(f"{folder / WEIGHTS_FILE}: missing tensors {missing}")
+            raise ValueError(f"{weights_path}: missing tensors {missing}")
         policy.normalizer = Normalizer.from_tensors(tensors)
+        if not all(bool((std > 0).all()) for std in (policy.normalizer.state_std, policy.normalizer.action_std)):
+            raise ValueError(f"{weights_path}: normalizer.state_std / action_std must be positive")
         weights = {k: v for k, v in tensors.items() if k not in norm_keys}
         try:
             result = policy.model.load_state_dict(weights, strict=False)
         except RuntimeError as err:  # shape mismatch
-            raise ValueError(f"{folder / WEIGHTS_FILE}: does not match {cfg_path}: "
+            raise ValueError(f"{weights_path}: does not match {cfg_path}: "
                              f"{str(err).splitlines()[-1].strip()}") from None
         if result.missing_keys or result.unexpected_keys:
-            raise ValueError(f"{folder / WEIGHTS_FILE}: does not match {cfg_path} — missing "
+            raise ValueError(f"{weights_path}: does not match {cfg_path} — missing "
                              f"{result.missing_keys[:5]}, unexpected {result.unexpected_keys[:5]}")
         return policy
 

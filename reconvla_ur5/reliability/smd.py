@@ -67,11 +67,10 @@ class SMD:
         mean = s.mean(axis=0)
         centred = s - mean
         cov = centred.T @ centred / (n - 1) + ridge * np.eye(d)
-        eig = np.linalg.eigvalsh(cov)
-        if eig[0] <= max(eig[-1], 0.0) * d * np.finfo(np.float64).eps:
+        singular = _singular(cov)
+        if singular:
             raise ValueError(
-                f"covariance of the {n} expert states (width {d}) is singular: smallest "
-                f"eigenvalue {eig[0]:.3g} vs largest {eig[-1]:.3g} with ridge={ridge}; use "
+                f"covariance of the {n} expert states (width {d}) is {singular} with ridge={ridge}; use "
                 f"ridge > 0, more varied states, or drop constant/collinear components")
         return cls(mean, np.linalg.cholesky(cov), ridge, n)
 
@@ -128,14 +127,20 @@ class SMD:
         if not (np.allclose(chol, np.tril(chol)) and (np.diag(chol) > 0).all()):
             raise ValueError(f"{st_path}: tensor 'chol' is not a lower-triangular Cholesky "
                              f"factor with a positive diagonal")
+        singular = _singular(chol @ chol.T)
+        if singular:  # distances through it would be infinite or noise
+            raise ValueError(f"{st_path}: tensor 'chol' gives a covariance that is {singular}; refit "
+                             f"with `reconvla-ur5 calibrate smd`")
         ridge, n_fit = cfg["ridge"], cfg["n_fit"]
         if not (isinstance(ridge, (int, float)) and np.isfinite(ridge) and ridge >= 0):
             raise ValueError(f"{json_path}: field 'ridge' must be a number >= 0; got {ridge!r}")
         if not isinstance(n_fit, int) or n_fit < 2:
             raise ValueError(f"{json_path}: field 'n_fit' must be an integer >= 2; got {n_fit!r}")
         thr = cfg["threshold"]
-        if thr is not None and not (isinstance(thr, (int, float)) and np.isfinite(thr)):
-            raise ValueError(f"{json_path}: field 'threshold' must be a finite number or null; "
+        # Distances are >= 0: a threshold <= 0 would halt every step.
+        if thr is not None and not (isinstance(thr, (int, float)) and not isinstance(thr, bool)
+                                    and np.isfinite(thr) and thr > 0):
+            raise ValueError(f"{json_path}: field 'threshold' must be a positive finite number or null; "
                              f"got {thr!r}")
         info = cfg.get("threshold_info") or {}
         if not isinstance(info, dict):
@@ -143,6 +148,17 @@ class SMD:
         smd = cls(mean, chol, ridge, n_fit, thr, info)
         smd._source = f"the SMD loaded from {Path(folder)}"
         return smd
+
+
+def _singular(cov: np.ndarray) -> str | None:
+    """How ``cov`` is singular or numerically so (smallest eigenvalue ≤ d·ε·largest, or not
+    finite), for a message; None when it is fine."""
+    if not np.isfinite(cov).all():
+        return "not finite"
+    eig = np.linalg.eigvalsh(cov)
+    if eig[0] <= max(eig[-1], 0.0) * cov.shape[0] * np.finfo(np.float64).eps:
+        return f"singular: smallest eigenvalue {eig[0]:.3g} vs largest {eig[-1]:.3g}"
+    return None
 
 
 def smd_threshold_quantile(calib_distances, gamma: float = 0.99) -> float:
