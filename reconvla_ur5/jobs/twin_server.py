@@ -22,6 +22,27 @@ from reconvla_ur5.robot import ur5
 from reconvla_ur5.twin.server import READY_LINE
 
 
+def resolve_safety(config, safety_config):
+    """What ``--config`` and ``--safety-config`` ask for: the factory default, a twin cell's
+    (``ValueError`` for a real cell's configuration), a file's changes to either. Here, not in
+    ``twin.server``, because reading a cell configuration is the control layer's."""
+    from reconvla_ur5.control.config import load_config
+    from reconvla_ur5.twin.controller import ProtectiveStopLimits
+    from reconvla_ur5.twin.server.safety_config import (
+        factory_safety,
+        read_safety_config,
+    )
+
+    if config is None:
+        base = factory_safety()
+    elif (kind := load_config(config).robot.kind) != "twin":
+        raise ValueError(f"{config}: [robot] kind = {kind!r}; --config takes a twin cell (kind = \"twin\"): "
+                         "a real cell's safety lives on its controller (describe it with --safety-config)")
+    else:
+        base = ProtectiveStopLimits()  # what the twin cell runs in-process
+    return read_safety_config(safety_config, base) if safety_config is not None else base
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="reconvla-ur5 twin-server",
@@ -58,7 +79,6 @@ def main(argv: list[str]) -> int:
         print(f"twin-server: --unlock-delay-s must be in [0, 3600) s, got {args.unlock_delay_s}", file=sys.stderr)
         return 2
     from reconvla_ur5.twin.server.net import loopback_host
-    from reconvla_ur5.twin.server.safety_config import resolve_safety
     from reconvla_ur5.twin.server.server import TwinServer
     from reconvla_ur5.twin.twin import Twin
 

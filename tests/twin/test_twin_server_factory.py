@@ -21,13 +21,13 @@ import pytest
 from support.twin_server import free_loopback_host, start_twin_server
 
 from reconvla_ur5.files import REPO_ROOT
-from reconvla_ur5.jobs.twin_server import main
+from reconvla_ur5.jobs.twin_server import main, resolve_safety
 from reconvla_ur5.twin import constants as C
 from reconvla_ur5.twin.controller import ProtectiveStopLimits
 from reconvla_ur5.twin.server import protocol as P
 from reconvla_ur5.twin.server.control_box import ControlBox, Session
 from reconvla_ur5.twin.server.dashboard import DashboardServer
-from reconvla_ur5.twin.server.safety_config import factory_safety, resolve_safety
+from reconvla_ur5.twin.server.safety_config import factory_safety
 from reconvla_ur5.twin.server.twin_port import TwinPort
 from reconvla_ur5.twin.twin import Twin
 

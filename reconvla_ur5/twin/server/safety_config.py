@@ -5,7 +5,7 @@ planes, so a program written for a robot out of the box runs unchanged; the tabl
 as the scene's physical obstacle (touching it is a contact-force stop). A cell's safety only
 when asked:
 
-* ``--config CELL.toml`` — a twin cell's configuration (``[robot] kind = "twin"``, e.g.
+* ``--config CELL.toml`` (read by ``jobs.twin_server``) — a twin cell's configuration (``[robot] kind = "twin"``, e.g.
   ``configs/sim.toml``): the limits that cell's twin runs in-process (``ProtectiveStopLimits()``,
   the TCP box of ``twin/constants.py``);
 * ``--safety-config FILE.toml`` — keys that override the factory defaults (or the cell's)::
@@ -36,17 +36,6 @@ def factory_safety() -> ProtectiveStopLimits:
     """A factory-default UR5's: the TCP box is all of space (a new robot has no boundary)."""
     return ProtectiveStopLimits(box_min_m=(-math.inf,) * 3, box_max_m=(math.inf,) * 3,
                                 force_limit_n=C.FACTORY_FORCE_LIMIT_N)
-
-
-def cell_safety(config: str | Path) -> ProtectiveStopLimits:
-    """The controller safety of the twin cell ``config`` describes (``ValueError`` for a real cell)."""
-    from reconvla_ur5.control.config import load_config
-
-    kind = load_config(config).robot.kind
-    if kind != "twin":
-        raise ValueError(f"{config}: [robot] kind = {kind!r}; --config takes a twin cell (kind = \"twin\"): "
-                         "a real cell's safety lives on its controller (describe it with --safety-config)")
-    return ProtectiveStopLimits()
 
 
 def _numbers(path, key: str, value, n: int | None):
@@ -82,9 +71,3 @@ def read_safety_config(path: str | Path, base: ProtectiveStopLimits) -> Protecti
         return dataclasses.replace(base, **changes)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
-
-
-def resolve_safety(config: str | Path | None, safety_config: str | Path | None) -> ProtectiveStopLimits:
-    """What ``--config`` and ``--safety-config`` ask for: the factory default, a twin cell's, a file's."""
-    base = cell_safety(config) if config is not None else factory_safety()
-    return read_safety_config(safety_config, base) if safety_config is not None else base
