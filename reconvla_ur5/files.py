@@ -29,8 +29,8 @@ def read_toml(path: str | Path, what: str = "file") -> dict:
     if not path.is_file():
         raise ValueError(f"{path}: {what} not found")
     try:
-        return tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{path}: not valid TOML ({err})") from None
 
 

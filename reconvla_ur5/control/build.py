@@ -117,9 +117,14 @@ def open_ur5(cfg: LoopConfig):
 
 def check_parts(cfg: LoopConfig, policy, cqr, smd) -> None:
     """The loaded parts fit each other: the CQR model's feature width is the policy's latent
-    width plus the action's, the SMD statistics are of the loop's state."""
+    width plus the action's, the SMD statistics are of the loop's state, the loop captures every
+    camera the policy reads."""
     from reconvla_ur5.conventions import ACTION_DIM, STATE_DIM
 
+    missing = sorted(set(policy.cameras) - set(cfg.loop.cameras))
+    if missing:  # otherwise every decision fails on the missing image
+        raise ValueError(f"{cfg.source}: [loop] cameras: expected every camera the policy reads "
+                         f"{list(policy.cameras)}, got {list(cfg.loop.cameras)} (no {missing})")
     latent = int(policy.latent_dim)
     if cqr is not None and cqr.feature_width != latent + ACTION_DIM:
         raise ValueError(f"{cfg.reliability.cqr / 'cqr.json'}: feature width {cqr.feature_width} does not match the "

@@ -617,7 +617,7 @@ class CompactFlowPolicy:
         self.num_threads = num_threads
         self.model = CompactFlowModel(self.config).eval()
         self.normalizer = normalizer or Normalizer.identity(self.config)
-        self.chunk_size = self.config.chunk_size
+        self.chunk_size, self.cameras = self.config.chunk_size, tuple(self.config.cameras)
         self.latent_dim = self.config.width
         self._word_cache: dict[str, torch.Tensor] = {}
 

@@ -53,6 +53,7 @@ class Policy(Protocol):
 
     chunk_size: int
     latent_dim: int
+    cameras: tuple[str, ...]  # the images every observation must hold
 
     def sample(self, observation: Observation, k: int, generator: torch.Generator) -> Candidates:
         """Draw ``k`` chunks in one call; all noise comes from ``generator``."""

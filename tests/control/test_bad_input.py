@@ -53,6 +53,7 @@ CONFIG_CASES = {
                           "[safety.envelope] max_radius_m"),
     "no cameras": (r"^cameras = .*", "cameras = []", "[loop] cameras"),
     "a camera twice": (r"^cameras = .*", 'cameras = ["scene", "scene"]', "[loop] cameras"),
+    "a camera the policy reads left out": (r"^cameras = .*", 'cameras = ["scene"]', "[loop] cameras"),
     "k beyond the maximum": (r"^k = .*", "k = 1000", "[reliability] k"),
     "servo rate a string": (r"^rate_hz = .*", 'rate_hz = "125"', "[servo] rate_hz"),
     "tcp_offset NaN": (r"^tcp_offset = .*", "tcp_offset = [0.0, 0.0, nan, 0.0, 0.0, 0.0]", "[kinematics] tcp_offset"),
@@ -170,3 +171,10 @@ def test_the_shipped_limits_leave_the_shipped_configs_alone(cell, tmp_path, caps
     """The good cell runs (the bounds refuse only what they should)."""
     assert run(cell / "sim.toml", tmp_path / "out") == 0
     assert (tmp_path / "out" / "summary.json").is_file()
+
+
+def test_a_config_of_random_bytes_is_one_line_naming_it(tmp_path, capsys):
+    config = tmp_path / "bytes.toml"
+    config.write_bytes(os.urandom(256) + b"\xff\xfe")
+    rc = run(config, tmp_path / "out")
+    assert_refused(rc, capsys.readouterr().err, f"{config}: not valid TOML", out=tmp_path / "out")
