@@ -24,6 +24,7 @@ from reconvla_ur5.policy.compact import CompactFlowConfig, CompactFlowPolicy
 from reconvla_ur5.policy.protocol import Candidates
 from reconvla_ur5.reliability.cqr import CQR
 from reconvla_ur5.reliability.smd import SMD, smd_threshold_quantile
+from reconvla_ur5.robot.safety import SafetyConfig, SafetyLayer
 from reconvla_ur5.conventions import state_from_tcp_pose
 from reconvla_ur5.envs.task_env import TaskEnv
 
@@ -385,11 +386,14 @@ def test_a_backend_false_ends_the_episode_safely_with_the_reason(tmp_path, polic
 
 
 def test_an_unreachable_target_is_refused_in_enforce_mode(tmp_path, policy, cqr, smd):
-    # Clamps wide open, so only reachability decides: each action asks for 0.4 m outward.
-    wide = {"mode": "enforce", "max_step_m": 2.0, "workspace_min_m": (-2.0, -2.0, -0.5),
-            "workspace_max_m": (2.0, 2.0, 2.0)}
-    cfg = config(reliability={"mode": "cqr", "k": 3, "smd_gate": False}, safety=wide)
+    # Clamps wide open, so only reachability decides: each action asks for 0.4 m outward. A loop
+    # configuration refuses such a step (beyond the tool's 1 m/s per decision), so the arm's layer
+    # is given it directly.
+    wide = SafetyConfig(mode="enforce", max_step_m=2.0, workspace_min_m=(-2.0, -2.0, -0.5),
+                        workspace_max_m=(2.0, 2.0, 2.0))
+    cfg = config(reliability={"mode": "cqr", "k": 3, "smd_gate": False})
     ep = Episode(cfg, Drift(policy, push_m=(0.6, 0.0, 0.0)), cqr, smd)
+    ep.env.arm.safety = SafetyLayer(wide, ep.env.arm.safety.kinematics)
     start = ep.env.arm.read().tcp_pose_base
     try:
         result = ep.run(tmp_path, max_steps=3)
