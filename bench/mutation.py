@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import fnmatch
 import json
 import os
 import subprocess
@@ -33,8 +34,15 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 EQUIVALENT = ROOT / "bench" / "mutation_equivalent.toml"
-DEFAULT_PATTERNS = ("reconvla_ur5.reliability*", "reconvla_ur5.robot.safety*", "reconvla_ur5.control.loop*",
-                    "reconvla_ur5.campaign.report*")
+# The loop's gate and halt path and the report's statistics: the functions that decide when the
+# arm stops and what a campaign concludes (the rest of those modules is plumbing and formatting).
+LOOP_GATE = ("gate", "_halt_and_ask", "_on_watchdog", "_operator_stop", "_wait_for_operator")
+REPORT_STATS = ("_rate", "pairs", "paired_test", "_versus_default", "success_table", "score_vectors",
+                "metrics_table", "_episode_max", "_judged", "threshold_analysis", "shift_table", "coverage_table",
+                "edge_table")
+DEFAULT_PATTERNS = ("reconvla_ur5.reliability*", "reconvla_ur5.robot.safety*",
+                    *(f"reconvla_ur5.control.loop.xǁControlLoopǁ{f}__mutmut_*" for f in LOOP_GATE),
+                    *(f"reconvla_ur5.campaign.report.x_{f}__mutmut_*" for f in REPORT_STATS))
 KILLED = {1, 3, 36, 24, -24, 152, 255, -9, -11, 37}  # test failure, pytest error, timeout, crash, type check
 SURVIVED, NO_TESTS = {0}, {5, 33}
 
@@ -106,7 +114,7 @@ def try_mutant(mutant: str, pytest_args: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("patterns", nargs="*", help="mutant names to run (fnmatch); default: all configured")
+    parser.add_argument("patterns", nargs="*", help="mutant names (fnmatch); default: the modules and functions above")
     parser.add_argument("--run", action="store_true", help="run mutmut first (resumes mutants/)")
     parser.add_argument("--max-children", type=int, default=os.cpu_count() or 2)
     parser.add_argument("--survivors", action="store_true", help="print each unjudged survivor's diff")
@@ -124,10 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     if not codes:
         print("bench/mutation.py: no mutmut results in mutants/; run with --run", file=sys.stderr)
         return 2
-    if args.patterns:
-        import fnmatch
-
-        codes = {k: v for k, v in codes.items() if any(fnmatch.fnmatch(k, p) for p in args.patterns)}
+    patterns = args.patterns or DEFAULT_PATTERNS
+    codes = {k: v for k, v in codes.items() if any(fnmatch.fnmatch(k, p) for p in patterns)}
     rows, survivors, stale = table(codes, equivalents())
     print("\n".join(rows))
     for line in stale:

@@ -39,8 +39,11 @@ class SMD:
 
     def __init__(self, mean: np.ndarray, chol: np.ndarray, ridge: float, n_fit: int,
                  threshold: float | None = None, threshold_info: dict | None = None):
-        self.mean = np.ascontiguousarray(mean, dtype=np.float64)
-        self.chol = np.ascontiguousarray(chol, dtype=np.float64)
+        # Checked here as well as in load: a NaN parameter gives NaN distances, which never flag.
+        self.mean = finite_vector("SMD mean", mean)
+        self.chol = finite_matrix("SMD chol", chol, width=self.mean.shape[0], min_rows=self.mean.shape[0])
+        if self.chol.shape[0] != self.mean.shape[0]:
+            raise ValueError(f"SMD chol must be ({self.width}, {self.width}); got {self.chol.shape}")
         self.ridge = float(ridge)
         self.n_fit = int(n_fit)
         self.threshold = None if threshold is None else float(threshold)

@@ -120,3 +120,15 @@ def test_youden_needs_both_outcomes():
         youden_threshold([1.0, 2.0], [True, True], np.arange(10.0))
     with pytest.raises(ValueError, match="failed has 1 entries; expected 2"):
         youden_threshold([1.0, 2.0], [True], np.arange(10.0))
+
+
+@pytest.mark.parametrize("mean, chol, match", [
+    ([np.nan, 0.0], np.eye(2), r"^SMD mean has NaN or infinite values"),
+    ([0.0, 0.0], [[1.0, 0.0], [np.inf, 1.0]], r"^SMD chol has NaN or infinite values"),
+    ([0.0, 0.0], np.eye(3), r"^SMD chol has 3 features per row; expected 2$"),
+    ([0.0, 0.0], np.eye(3)[:, :2], r"^SMD chol must be \(2, 2\); got \(3, 2\)$"),
+])
+def test_a_model_with_non_finite_or_misshapen_parameters_is_refused(mean, chol, match):
+    # NaN parameters would give NaN distances, which never exceed a threshold: no halt, ever.
+    with pytest.raises(ValueError, match=match):
+        SMD(np.asarray(mean), np.asarray(chol), ridge=0.0, n_fit=10)
