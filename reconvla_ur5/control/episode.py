@@ -5,14 +5,24 @@
 (``steps.jsonl``, then ``episode.json``). :func:`run_twin_episode` is it on the twin: the
 scene comes from ``(task, condition, seed)`` (``envs.task_env.TaskEnv``), the task's success
 predicate ends the episode, and the task's verdict on the final poses is its ``success``.
+:func:`run_episodes` runs several and keeps ``summary.json``; :class:`SignalStop` makes
+SIGINT / SIGTERM end such a run cleanly.
 """
 
 from __future__ import annotations
 
+import signal
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
+from typing import Self
 
-from reconvla_ur5.control.operator import OperatorChannel, SceneView, Trial, TrialPlace
+from reconvla_ur5.control.operator import (
+    LoopStatus,
+    OperatorChannel,
+    SceneView,
+    Trial,
+    TrialPlace,
+)
 
 
 def run_episode(cfg, arm, cameras: dict, parts, task, condition: str, seed: int, folder: Path, *,
@@ -101,6 +111,15 @@ def run_twin_episode(cfg, env, parts, task, condition: str, seed: int, folder: P
 SUMMARY_FIELDS = ("task, condition, mode, seed, success, halted_by_smd, protective_stop, steps, end_reason, "
                   "halts, holds, smd_gate, safety_mode, scores.{cqr_chosen,cqr_min,smd}.{max,mean,final}, "
                   "operator_label.{success,note,labelled_at} (panel)")
+# The rules, leading ``end_reason`` as control.loop writes it, that end an episode in a fault of
+# the robot (the lost controller is a robot_fault). Every other end is an outcome of the
+# episode: success, max_steps, a halt, a lost policy server, the watchdog.
+ROBOT_FAULT_RULES = ("protective_stop", "emergency_stop", "robot_fault")
+
+
+def ended_in_robot_fault(episode: dict) -> bool:
+    """Whether a ``summary.json`` episode ended in a robot fault (or saw a protective stop)."""
+    return bool(episode["protective_stop"]) or episode["end_reason"].startswith(ROBOT_FAULT_RULES)
 
 
 class TwinCell:
@@ -184,7 +203,9 @@ def run_episodes(cfg, *, task_name: str, condition: str, episodes: int, seed: in
     cell = open_cell(cfg)
     try:
         for i in range(episodes):
-            if operator.run_aborted:  # a panel's abort ends the run, not just the episode
+            # Idle between episodes: the one before is recorded, so a signal may stop the run at once.
+            operator.set_status(LoopStatus.IDLE)
+            if operator.run_aborted:  # a panel's abort or a signal ends the run, not just the episode
                 break
             ep_seed = seed + i
             name = f"{task.name}-{condition}-{cfg.reliability.mode}-s{ep_seed}"
@@ -209,6 +230,43 @@ def run_episodes(cfg, *, task_name: str, condition: str, episodes: int, seed: in
         cell.close()
         _close(policy)
     return summary
+
+
+class SignalStop:
+    """SIGINT and SIGTERM end a run of :func:`run_episodes` cleanly, in the main thread (the
+    only one that may set handlers): while ``with SignalStop(operator) as stop:`` is open the
+    first such signal aborts the run (no further episode) and raises
+    :class:`~reconvla_ur5.control.loop.Interrupted`, which the loop ends the running episode on
+    — through ``arm.close()``, its record written, ``end_reason`` "interrupted by signal ...".
+    While a finished episode is being recorded (the loop's status ``done``) nothing is raised:
+    the run stops once the record and the summary are written. Raised outside an episode
+    (loading, connecting), it ends the ``with`` block there. :attr:`signum` is the signal that
+    came; later ones are ignored, since the clean-up is bounded and must finish."""
+
+    def __init__(self, operator: OperatorChannel):
+        self.operator = operator
+        self.signum: int | None = None
+
+    def __enter__(self) -> Self:
+        # Imported here: the loop brings torch, which the command's start-up does without.
+        from reconvla_ur5.control.loop import Interrupted
+
+        self._interrupted = Interrupted
+        self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        return isinstance(exc, self._interrupted)
+
+    def _handle(self, signum: int, frame) -> None:
+        if self.signum is not None:
+            return
+        self.signum = signum
+        self.operator.abort_run()  # no further episode, and a halted loop stops waiting
+        if self.operator.status != LoopStatus.DONE:
+            raise self._interrupted(signum)
 
 
 def _close(policy) -> None:

@@ -14,12 +14,14 @@ Each executed action is one step::
 The loop knows nothing about which robot, policy or cell it runs: those come built from the
 configuration (:mod:`reconvla_ur5.control.build`). Every step is recorded
 (:class:`~reconvla_ur5.control.records.StepRecord`); the episode always ends through
-``arm.close()`` — ``servoStop()`` then ``stopScript()`` — whatever happened.
+``arm.close()`` — ``servoStop()`` then ``stopScript()`` — whatever happened, a signal
+(:class:`Interrupted`) included.
 """
 
 from __future__ import annotations
 
 import math
+import signal
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -96,6 +98,17 @@ class _EndEpisode(Exception):
     def __init__(self, reason: str, *, smd_halt: bool = False, protective: bool = False, fault: bool = False):
         super().__init__(reason)
         self.reason, self.smd_halt, self.protective, self.fault = reason, smd_halt, protective, fault
+
+
+class Interrupted(BaseException):
+    """A signal (SIGINT, SIGTERM) asks the process to stop; raised by the command's handler
+    (``control.episode.SignalStop``), it ends the running episode through ``arm.close()`` with
+    its record. A ``BaseException``, as ``KeyboardInterrupt`` is, so no ``except Exception``
+    on the way swallows it."""
+
+    def __init__(self, signum: int):
+        super().__init__(f"interrupted by signal {signal.Signals(signum).name}")
+        self.signum = signum
 
 
 @dataclass
@@ -247,11 +260,15 @@ class ControlLoop:
         except UnsafeCommand as err:
             ep.end_reason = f"unsafe_command: {err}"
             self._record_fault(ep, ep.end_reason)
+        except Interrupted as sig:
+            ep.end_reason = str(sig)
         finally:
             ep.watchdog.stop()
+            # The episode is over either way (a signal during close still lets it send stopScript):
+            # keep the first reason.
             try:
                 problem = self.arm.close()
-            except Exception as err:  # the episode is over either way; keep the first reason
+            except (Exception, Interrupted) as err:
                 problem = f"close failed: {err}"
             if problem:
                 ep.end_reason += f"; {problem}"

@@ -13,15 +13,37 @@ Everything not given on the command line comes from ``--config`` (default
 On the twin each episode gets a fresh scene (task layout and condition drawn from the seed)
 and the task's success predicate ends it early; on a UR5 the scene is the real one and
 ``success`` is left ``null`` (to be judged by the operator).
+
+SIGINT (Ctrl-C) and SIGTERM stop the arm through the loop's ending (``servoStop()``, then
+``stopScript()``), record the episode as "interrupted by signal ...", write the summary and
+start no further episode.
+
+Exit codes:
+
+* 0 — the episodes ran and none ended in a robot fault: success, max_steps, an SMD or
+  operator halt, a policy error or a lost policy server are recorded outcomes;
+* 2 — bad input (command line, configuration, artifacts), or the UR controller, the cameras
+  or the policy server cannot be reached at the start: one line on stderr;
+* 3 — an episode ended in a robot fault: a protective or emergency stop, the lost
+  controller, another command the robot refused (``control.episode.ROBOT_FAULT_RULES``);
+* 128 + N — stopped by signal N: 130 for SIGINT, 143 for SIGTERM.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
-from reconvla_ur5.control.episode import describe, run_episodes
+from reconvla_ur5.control.episode import (
+    SignalStop,
+    describe,
+    ended_in_robot_fault,
+    run_episodes,
+)
+
+EXIT_BAD_INPUT, EXIT_ROBOT_FAULT = 2, 3
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", default="wipes_near_red_cup", help="task name (tasks/*.toml)")
     parser.add_argument("--condition", default="standard", help="shift condition (tasks/conditions.toml)")
     parser.add_argument("--mode", choices=MODES, help="selection mode")
-    parser.add_argument("--k", type=int, help="candidates per decision")
+    parser.add_argument("--k", type=int, help="candidates per decision (1..control.config.MAX_K)")
     parser.add_argument("--episodes", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1 per episode)")
     parser.add_argument("--robot", choices=ROBOT_KINDS, help="backend")
@@ -115,6 +137,22 @@ def report(summary: dict, out: Path) -> None:
     print(f"summary: {out / 'summary.json'}", flush=True)
 
 
+def check_arguments(args) -> None:
+    """Refuse numbers and an ``--out`` that argparse lets through (one-line ``ValueError``)."""
+    from reconvla_ur5.control.config import MAX_K
+
+    limits = (("--episodes", args.episodes, 1, None), ("--seed", args.seed, 0, None), ("--k", args.k, 1, MAX_K),
+              ("--max-steps", args.max_steps, 1, None))
+    for flag, value, low, high in limits:
+        if value is None or (low <= value and (high is None or value <= high)):
+            continue
+        expected = f"an integer in {low}..{high}" if high else "a positive integer" if low else "a non-negative integer"
+        raise ValueError(f"{flag}: expected {expected}, got {value}")
+    existing = next(p for p in (args.out, *args.out.parents) if p.exists())
+    if not existing.is_dir():
+        raise ValueError(f"--out {args.out}: {existing} exists and is not a folder")
+
+
 def main(argv: list[str]) -> int:
     from reconvla_ur5.jobs.with_panel import (
         add_panel_arguments,
@@ -126,9 +164,8 @@ def main(argv: list[str]) -> int:
     add_arguments(parser)
     add_panel_arguments(parser)
     args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error("--episodes must be >= 1")
     try:
+        check_arguments(args)
         if args.panel:
             check_panel_arguments(args)  # a bad bind is refused before anything loads or binds
             cfg = config_from_args(args)
@@ -140,11 +177,23 @@ def main(argv: list[str]) -> int:
 
             return serve_run(args, cfg, start)
         cfg = config_from_args(args)
-        summary = run_episodes(cfg, task_name=args.task, condition=args.condition, episodes=args.episodes,
-                               seed=args.seed, out=args.out, max_steps=args.max_steps, operator=operator_for(cfg),
-                               progress=None if args.quiet else Progress)
+        operator = operator_for(cfg)
+        with SignalStop(operator) as stop:
+            summary = run_episodes(cfg, task_name=args.task, condition=args.condition, episodes=args.episodes,
+                                   seed=args.seed, out=args.out, max_steps=args.max_steps, operator=operator,
+                                   progress=None if args.quiet else Progress)
     except (ValueError, FileNotFoundError, ConnectionError) as err:
         print(f"reconvla-ur5 run: {err}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    if stop.signum is not None:
+        kept = f"summary: {args.out / 'summary.json'}" if (args.out / "summary.json").is_file() else "no episode ran"
+        print(f"reconvla-ur5 run: interrupted by signal {signal.Signals(stop.signum).name}; the arm is stopped; "
+              f"{kept}", file=sys.stderr)
+        return 128 + stop.signum
     report(summary, args.out)
+    faults = [ep for ep in summary["episodes"] if ended_in_robot_fault(ep)]
+    if faults:
+        print(f"reconvla-ur5 run: {len(faults)} of {len(summary['episodes'])} episode(s) ended in a robot fault: "
+              f"{faults[0]['end_reason']}", file=sys.stderr)
+        return EXIT_ROBOT_FAULT
     return 0

@@ -8,6 +8,9 @@ the safety clamps live here and :meth:`Arm.send_action` returns what was actuall
 Every ur_rtde return value is checked: a ``False`` raises :class:`RobotFault` with the reason
 and the controller's safety/runtime state, and the caller ends the episode through
 :meth:`Arm.close` (``servoStop()`` then ``stopScript()``, ur_rtde's fixed-rate loop idiom).
+A lost connection to the controller is a :class:`RobotFault` at the next :meth:`Arm.read` (or
+:meth:`Arm.keepalive`, while an operator decides), and :meth:`Arm.close` then sends nothing
+(ur_rtde would wait for an answer that cannot come).
 After :meth:`Arm.halt` no motion command is sent until :meth:`Arm.resume`. Every backend
 call but :meth:`Arm.status`'s goes through one lock, so a watchdog thread may halt the arm
 while the loop is deciding and a panel may unlock it between episodes.
@@ -30,6 +33,13 @@ from reconvla_ur5.robot.robotiq import GripperError
 from reconvla_ur5.robot.safety import SafetyLayer, SafetyVerdict, UnsafeCommand, check_sendable
 
 GRIP_COUNTS = 255  # Robotiq positions 0..255 (0 open); grip in [0, 1] maps to round(255·grip)
+CONTROLLER_LOST = "lost the connection to the controller"
+GRIPPER_ERRORS = (GripperError, OSError)  # OSError: the URCap socket itself failed
+# After a stop that returns no status (ur_rtde's stopL) the TCP counts as at rest below these
+# speeds (m/s, rad/s). REPORT_LAG_S: how long the state ur_rtde reports may take to show what
+# just happened (a stop, a lost connection): a few RTDE packages.
+AT_REST_M_S, AT_REST_RAD_S = 1e-3, 1e-2
+REPORT_LAG_S = 0.1
 
 
 class RobotFault(RuntimeError):
@@ -161,11 +171,24 @@ class Arm:
 
     # -- checks ----------------------------------------------------------------------------
     def _diagnostics(self) -> str:
+        if not self._connected():
+            return CONTROLLER_LOST
         try:
             return (f"safety_mode={self.receive.getSafetyMode()} runtime_state={self.receive.getRuntimeState()} "
                     f"protective_stopped={self.receive.isProtectiveStopped()}")
         except Exception as err:  # the status is diagnostic only; the fault is already known
             return f"status unavailable ({err})"
+
+    def _connected(self) -> bool:
+        return bool(self.control.isConnected() and self.receive.isConnected())
+
+    def _gripper_fault(self, err: Exception) -> RobotFault:
+        """A failed gripper call. Its socket is the controller's: when the controller is gone,
+        ur_rtde reports the lost connection too, soon after."""
+        deadline = time.monotonic() + REPORT_LAG_S
+        while self._connected() and time.monotonic() < deadline:
+            time.sleep(0.005)
+        return RobotFault(f"gripper: {err}" + ("" if self._connected() else f" ({CONTROLLER_LOST})"))
 
     def _check(self, ok, call: str) -> None:
         if ok is not True:
@@ -185,8 +208,8 @@ class Arm:
             try:
                 if not self.gripper.is_active():
                     self.gripper.activate()
-            except GripperError as err:
-                raise RobotFault(f"gripper: {err}") from err
+            except GRIPPER_ERRORS as err:
+                raise self._gripper_fault(err) from err
             self._watchdog_armed = False
             self.halted = False
             self._interrupt.clear()
@@ -196,6 +219,8 @@ class Arm:
     def close(self) -> str | None:
         """ur_rtde's ending: ``servoStop()`` then ``stopScript()``; returns a problem, if any."""
         with self.lock:
+            if not self._connected():
+                return "servoStop()/stopScript() not sent: no connection to the controller"
             problem = None
             try:
                 if self.control.servoStop(self.servo.stop_deceleration) is not True:
@@ -206,14 +231,17 @@ class Arm:
 
     # -- reading ---------------------------------------------------------------------------
     def read(self) -> RobotState:
-        """The controller's current state; :class:`RobotFault` if it is not finite."""
+        """The controller's current state; :class:`RobotFault` if it is not finite or the
+        connection to the controller is lost (the getters would repeat the last state)."""
         with self.lock:
+            if not self._connected():
+                raise RobotFault(CONTROLLER_LOST)
             tcp = np.asarray(self.receive.getActualTCPPose(), dtype=float)
             q = np.asarray(self.receive.getActualQ(), dtype=float)
             try:
                 grip = self.gripper.get_current_position() / GRIP_COUNTS
-            except GripperError as err:
-                raise RobotFault(f"gripper: {err}") from err
+            except GRIPPER_ERRORS as err:
+                raise self._gripper_fault(err) from err
             state = RobotState(tcp, q, float(grip), float(self.receive.getTimestamp()),
                                int(self.receive.getSafetyMode()), int(self.receive.getRuntimeState()),
                                bool(self.receive.isProtectiveStopped()), bool(self.receive.isEmergencyStopped()))
@@ -275,8 +303,8 @@ class Arm:
                 raise RobotFault("gripper motion requested while halted")
             try:
                 ok = self.gripper.move(count, self.servo.grip_speed, self.servo.grip_force)
-            except GripperError as err:
-                raise RobotFault(f"gripper: {err}") from err
+            except GRIPPER_ERRORS as err:
+                raise self._gripper_fault(err) from err
             self._check(ok, "gripper.move()")
         self._last_grip = count
         return count
@@ -314,7 +342,25 @@ class Arm:
             self.halted = True
             if self.control.servoStop(self.servo.stop_deceleration) is True:
                 return
-            self._check(self.control.stopL(self.servo.stop_deceleration), "stopL() after servoStop() refused")
+            ok = self.control.stopL(self.servo.stop_deceleration)
+            if ok is None:  # ur_rtde 1.6.5's stopL returns no status: the controller says whether it stopped
+                if not self._at_rest():
+                    raise RobotFault(f"stopL() after servoStop() refused: the TCP is not reported at rest "
+                                     f"({self._diagnostics()})")
+                return
+            self._check(ok, "stopL() after servoStop() refused")
+
+    def _at_rest(self) -> bool:
+        """Whether the controller reports the TCP at rest within :data:`REPORT_LAG_S`."""
+        deadline = time.monotonic() + REPORT_LAG_S
+        while self._connected():
+            v = np.asarray(self.receive.getActualTCPSpeed(), dtype=float)
+            if np.linalg.norm(v[:3]) < AT_REST_M_S and np.linalg.norm(v[3:]) < AT_REST_RAD_S:
+                return True
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(self.servo.period_s)
+        return False
 
     def interrupt(self) -> None:
         """Stop the servo stream within one period, from any thread (an operator's halt;
@@ -322,8 +368,11 @@ class Arm:
         self._interrupt.set()
 
     def keepalive(self) -> None:
-        """Kick the controller watchdog without moving (while the operator decides)."""
+        """Kick the controller watchdog without moving (while the operator decides); a lost
+        connection ends the wait as a :class:`RobotFault`."""
         with self.lock:
+            if not self._connected():
+                raise RobotFault(CONTROLLER_LOST)
             if self._watchdog_armed:
                 self._check(self.control.kickWatchdog(), "kickWatchdog()")
 

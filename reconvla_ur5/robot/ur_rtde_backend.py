@@ -7,12 +7,118 @@ this very module, unchanged.
 
 The objects are ur_rtde's own; :class:`reconvla_ur5.robot.arm.Arm` checks every return
 value (ur_rtde returns ``False`` on a protective stop, a stopped script or a timeout).
+
+Where ur_rtde 1.6.5 would wait for ever, this module bounds the wait:
+
+* once the controller is gone, ur_rtde's commands either raise from its reconnect attempt or,
+  those that wait for the controller's answer (servoStop, stopL, stopScript, ...), block for
+  ever. The control interface is wrapped (:class:`BoundedControl`): its commands answer
+  ``False`` (ur_rtde's own answer for a timeout) when the connection is down, and the waiting
+  ones run with a deadline;
+* ``RTDEReceiveInterface``'s constructor waits for ever, holding the GIL, on a port that
+  accepts but never answers; the RTDE port is asked for its protocol version first, with a
+  deadline (:func:`probe_rtde`).
+
+Connection failures raise ``ConnectionError("cannot connect to the UR controller at HOST: ...")``.
 """
 
 from __future__ import annotations
 
+import functools
+import socket
+import struct
+import threading
+
 from reconvla_ur5.robot.robotiq import PORT as GRIPPER_PORT
 from reconvla_ur5.robot.robotiq import RobotiqGripper
+
+DASHBOARD_PORT, RTDE_PORT = 29999, 30004
+# The control interface's commands that go to the controller (those the arm sends): the ones
+# that only send, and the ones that wait for its answer with how long each may (s). Stops take
+# well under a second; reuploadScript waits up to 5 s for the script to run.
+SEND_ONLY = ("servoL", "kickWatchdog")
+ANSWER_TIMEOUT_S = {"servoStop": 5.0, "stopL": 5.0, "stopScript": 5.0, "setWatchdog": 5.0, "reuploadScript": 10.0}
+_RTDE_REQUEST_PROTOCOL_VERSION = ord("V")  # UR's RTDE guide: >HB header, then >H version
+
+
+def probe_rtde(host: str, timeout_s: float) -> None:
+    """Ask the RTDE server on ``host`` for protocol version 2 within ``timeout_s``;
+    ``ConnectionError`` when it does not answer."""
+    where = f"RTDE interface (port {RTDE_PORT})"
+    reply = b""
+    try:
+        with socket.create_connection((host, RTDE_PORT), timeout=timeout_s) as sock:
+            sock.sendall(struct.pack(">HBH", 5, _RTDE_REQUEST_PROTOCOL_VERSION, 2))
+            while len(reply) < 4 and (chunk := sock.recv(4 - len(reply))):  # header + "accepted"
+                reply += chunk
+    except TimeoutError:
+        raise ConnectionError(f"{where} did not answer within {timeout_s:g} s") from None
+    except OSError as err:
+        raise ConnectionError(f"{where}: {err.strerror or err}") from None
+    if len(reply) < 4 or reply[2] != _RTDE_REQUEST_PROTOCOL_VERSION:
+        raise ConnectionError(f"{where} closed the connection without an RTDE answer")
+
+
+class BoundedControl:
+    """ur_rtde's ``RTDEControlInterface`` whose commands (:data:`SEND_ONLY`,
+    :data:`ANSWER_TIMEOUT_S`) return ``False`` once the connection is down: not sent when it
+    is down already, and when it drops during one (ur_rtde's reconnect then raises). A command
+    that waits for the answer runs in a worker thread (ur_rtde releases the GIL in it) with its
+    deadline; past it the interface counts as disconnected. A worker left waiting is a daemon
+    thread, so it never keeps the process alive. Every other call (the periods, the getters
+    of the state already received, disconnect) passes through.
+    """
+
+    def __init__(self, control):
+        self._control = control
+        self._lost = False
+        self._worker: threading.Thread | None = None
+
+    def isConnected(self) -> bool:
+        return not self._lost and self._control.isConnected()
+
+    def __getattr__(self, name: str):
+        call = getattr(self._control, name)
+        if name in ANSWER_TIMEOUT_S:
+            return functools.partial(self._bounded, ANSWER_TIMEOUT_S[name], call)
+        if name in SEND_ONLY:
+            return functools.partial(self._send, call)
+        return call
+
+    def _send(self, call, *args):
+        if not self.isConnected():
+            return False
+        try:
+            return call(*args)
+        except RuntimeError:
+            if self._control.isConnected():
+                raise
+            return False
+
+    def _bounded(self, timeout_s: float, call, *args):
+        # One at a time: a command interrupted by a signal may still be waiting.
+        if self._worker is not None:
+            self._worker.join(timeout_s)
+            self._lost |= self._worker.is_alive()
+        outcome: list = []
+
+        def run() -> None:
+            try:
+                outcome.append((True, self._send(call, *args)))
+            except BaseException as err:  # noqa: BLE001 — re-raised in the caller's thread
+                outcome.append((False, err))
+
+        self._worker = threading.Thread(target=run, name="ur_rtde-command", daemon=True)
+        self._worker.start()
+        self._worker.join(timeout_s)
+        if not outcome:
+            self._lost = True
+            return False
+        self._worker = None
+        returned, value = outcome[0]
+        if not returned:
+            raise value
+        return value
 
 
 class URRTDEBackend:
@@ -35,14 +141,23 @@ class URRTDEBackend:
         import rtde_receive
 
         self.host = host
+        cannot = f"cannot connect to the UR controller at {host}"
         self.dashboard = dashboard_client.DashboardClient(host)
-        self.dashboard.connect(connect_timeout_ms)
         try:
-            self.receive = rtde_receive.RTDEReceiveInterface(host, frequency_hz, rt_priority=rt_priority)
-            self.control = rtde_control.RTDEControlInterface(host, frequency_hz, rt_priority=rt_priority)
+            self.dashboard.connect(connect_timeout_ms)
         except RuntimeError as err:
-            self.dashboard.disconnect()
-            raise ConnectionError(f"ur_rtde could not connect to {host}: {err}") from err
+            raise ConnectionError(f"{cannot}: dashboard server (port {DASHBOARD_PORT}): {err}") from err
+        opened = [self.dashboard]
+        try:
+            probe_rtde(host, connect_timeout_ms / 1000)
+            self.receive = rtde_receive.RTDEReceiveInterface(host, frequency_hz, rt_priority=rt_priority)
+            opened.append(self.receive)
+            self.control = BoundedControl(rtde_control.RTDEControlInterface(host, frequency_hz,
+                                                                            rt_priority=rt_priority))
+        except (ConnectionError, RuntimeError) as err:
+            for client in opened:
+                client.disconnect()
+            raise ConnectionError(f"{cannot}: {err}") from err
         self.gripper = RobotiqGripper(host, gripper_port)
         try:
             self.gripper.connect()
