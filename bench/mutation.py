@@ -134,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     patterns = args.patterns or DEFAULT_PATTERNS
     codes = {k: v for k, v in codes.items() if any(fnmatch.fnmatch(k, p) for p in patterns)}
-    rows, survivors, stale = table(codes, equivalents())
+    rows, survivors, stale = table(codes, {k: v for k, v in equivalents().items()
+                                           if any(fnmatch.fnmatch(k, p) for p in patterns)})
     print("\n".join(rows))
     for line in stale:
         print(f"stale equivalent entry: {line}")

@@ -142,3 +142,19 @@ def test_split_refuses_bad_input(ids, fractions, message):
 def test_split_tolerates_rounding_in_the_fractions():
     parts = split_by_episode(np.arange(3), (1 / 3, 1 / 3, 1 / 3 + 5e-10), seed=0)
     assert [len(p) for p in parts] == [1, 1, 1]
+
+
+def test_tied_remainders_go_to_the_first_sets_among_many():
+    # Weights /43 over 21 episodes: weight 3 → 1.465 (floor 1), 2 → 0.977, 1 → 0.488. Fifteen
+    # extras: the eleven weight-2 sets, the three weight-1 sets, then the first weight-3 set in
+    # order (index 4). Beyond 16 sets numpy's default sort is not stable and hands it elsewhere.
+    w = np.array([1, 2, 2, 2, 3, 2, 2, 3, 3, 2, 1, 3, 2, 3, 2, 2, 1, 2, 2, 3])
+    parts = split_by_episode(np.arange(21), w / w.sum(), seed=0)
+    assert [len(p) for p in parts] == [1, 1, 1, 1, 2] + [1] * 15
+
+
+def test_fractions_may_be_any_real_numbers():
+    from fractions import Fraction
+
+    parts = split_by_episode(np.arange(4), (Fraction(1, 4), Fraction(3, 4)), seed=0)
+    assert [len(p) for p in parts] == [1, 3]
