@@ -8,7 +8,12 @@ rule, worked by hand below.
 import numpy as np
 import pytest
 
-from reconvla_ur5.reliability._checks import boolean_vector, finite_matrix, finite_vector, probability
+from reconvla_ur5.reliability._checks import (
+    boolean_vector,
+    finite_matrix,
+    finite_vector,
+    probability,
+)
 from reconvla_ur5.reliability.split import split_by_episode
 
 
