@@ -115,11 +115,19 @@ SUMMARY_FIELDS = ("task, condition, mode, seed, success, halted_by_smd, protecti
 # the robot (the lost controller is a robot_fault). Every other end is an outcome of the
 # episode: success, max_steps, a halt, a lost policy server, the watchdog.
 ROBOT_FAULT_RULES = ("protective_stop", "emergency_stop", "robot_fault")
+# The loop could not act (the policy failed or went silent, a camera's frames went stale, no
+# candidate was valid, a command failed its last check): the arm held and was stopped.
+LOOP_FAULT_RULES = ("policy_error", "watchdog", "unsafe_command", "held ")
 
 
 def ended_in_robot_fault(episode: dict) -> bool:
     """Whether a ``summary.json`` episode ended in a robot fault (or saw a protective stop)."""
     return bool(episode["protective_stop"]) or episode["end_reason"].startswith(ROBOT_FAULT_RULES)
+
+
+def ended_in_loop_fault(episode: dict) -> bool:
+    """Whether a ``summary.json`` episode ended because the loop could not act (``LOOP_FAULT_RULES``)."""
+    return episode["end_reason"].startswith(LOOP_FAULT_RULES)
 
 
 class TwinCell:

@@ -20,12 +20,14 @@ start no further episode.
 
 Exit codes:
 
-* 0 — the episodes ran and none ended in a robot fault: success, max_steps, an SMD or
-  operator halt, a policy error or a lost policy server are recorded outcomes;
+* 0 — the episodes ran and each ended in success, max_steps, an SMD or an operator halt;
 * 2 — bad input (command line, configuration, artifacts), or the UR controller, the cameras
   or the policy server cannot be reached at the start: one line on stderr;
 * 3 — an episode ended in a robot fault: a protective or emergency stop, the lost
   controller, another command the robot refused (``control.episode.ROBOT_FAULT_RULES``);
+* 4 — no robot fault, but an episode ended because the loop could not act: a policy error or
+  a lost policy server, the decision watchdog, stale camera frames or no valid candidate for
+  ``max_hold_steps`` in a row (``control.episode.LOOP_FAULT_RULES``); the arm held, then stopped;
 * 128 + N — stopped by signal N: 130 for SIGINT, 143 for SIGTERM.
 """
 
@@ -39,11 +41,12 @@ from pathlib import Path
 from reconvla_ur5.control.episode import (
     SignalStop,
     describe,
+    ended_in_loop_fault,
     ended_in_robot_fault,
     run_episodes,
 )
 
-EXIT_BAD_INPUT, EXIT_ROBOT_FAULT = 2, 3
+EXIT_BAD_INPUT, EXIT_ROBOT_FAULT, EXIT_LOOP_FAULT = 2, 3, 4
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -182,7 +185,7 @@ def main(argv: list[str]) -> int:
             summary = run_episodes(cfg, task_name=args.task, condition=args.condition, episodes=args.episodes,
                                    seed=args.seed, out=args.out, max_steps=args.max_steps, operator=operator,
                                    progress=None if args.quiet else Progress)
-    except (ValueError, FileNotFoundError, ConnectionError) as err:
+    except (ValueError, OSError) as err:  # OSError: FileNotFoundError, ConnectionError, a name too long
         print(f"reconvla-ur5 run: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if stop.signum is not None:
@@ -191,9 +194,11 @@ def main(argv: list[str]) -> int:
               f"{kept}", file=sys.stderr)
         return 128 + stop.signum
     report(summary, args.out)
-    faults = [ep for ep in summary["episodes"] if ended_in_robot_fault(ep)]
-    if faults:
-        print(f"reconvla-ur5 run: {len(faults)} of {len(summary['episodes'])} episode(s) ended in a robot fault: "
-              f"{faults[0]['end_reason']}", file=sys.stderr)
-        return EXIT_ROBOT_FAULT
+    for ended, what, code in ((ended_in_robot_fault, "a robot fault", EXIT_ROBOT_FAULT),
+                              (ended_in_loop_fault, "a fault of the policy, a camera or the loop", EXIT_LOOP_FAULT)):
+        faults = [ep for ep in summary["episodes"] if ended(ep)]
+        if faults:
+            print(f"reconvla-ur5 run: {len(faults)} of {len(summary['episodes'])} episode(s) ended in {what}: "
+                  f"{faults[0]['end_reason']}", file=sys.stderr)
+            return code
     return 0

@@ -167,15 +167,15 @@ class URCapServer:
                 while True:
                     try:
                         data = conn.recv(1024)
-                    except OSError:
+                        if not data:
+                            break
+                        buf += data
+                        while b"\n" in buf:
+                            line, buf = buf.split(b"\n", 1)
+                            reply = self._answer(line.decode("ascii", errors="replace").strip())
+                            conn.sendall(reply.encode("ascii") + b"\n")
+                    except OSError:  # the client reset the link (mid-reply too): serve the next one
                         break
-                    if not data:
-                        break
-                    buf += data
-                    while b"\n" in buf:
-                        line, buf = buf.split(b"\n", 1)
-                        reply = self._answer(line.decode("ascii", errors="replace").strip())
-                        conn.sendall(reply.encode("ascii") + b"\n")
 
     def close(self) -> None:
         try:

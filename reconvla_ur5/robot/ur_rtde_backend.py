@@ -17,7 +17,11 @@ Where ur_rtde 1.6.5 would wait for ever, this module bounds the wait:
   ones run with a deadline;
 * ``RTDEReceiveInterface``'s constructor waits for ever, holding the GIL, on a port that
   accepts but never answers; the RTDE port is asked for its protocol version first, with a
-  deadline (:func:`probe_rtde`).
+  deadline (:func:`probe_rtde`);
+* on a stalled link or a frozen controller the sockets stay up and ur_rtde repeats the last
+  state for ever, ``isConnected()`` true: the receive interface is wrapped
+  (:class:`FreshReceive`) so that a controller timestamp that stops advancing for
+  :data:`STALE_AFTER_S` counts as a lost connection (tests/faults: the loop ran blind otherwise).
 
 Connection failures raise ``ConnectionError("cannot connect to the UR controller at HOST: ...")``.
 """
@@ -28,6 +32,7 @@ import functools
 import socket
 import struct
 import threading
+import time
 
 from reconvla_ur5.robot.robotiq import PORT as GRIPPER_PORT
 from reconvla_ur5.robot.robotiq import RobotiqGripper
@@ -38,6 +43,9 @@ DASHBOARD_PORT, RTDE_PORT = 29999, 30004
 # well under a second; reuploadScript waits up to 5 s for the script to run.
 SEND_ONLY = ("servoL", "kickWatchdog")
 ANSWER_TIMEOUT_S = {"servoStop": 5.0, "stopL": 5.0, "stopScript": 5.0, "setWatchdog": 5.0, "reuploadScript": 10.0}
+# The controller streams its state at 125 / 500 Hz: no new package for this long means the link
+# or the controller is gone (its watchdog, when armed, has stopped the arm by then).
+STALE_AFTER_S = 1.0
 _RTDE_REQUEST_PROTOCOL_VERSION = ord("V")  # UR's RTDE guide: >HB header, then >H version
 
 
@@ -121,6 +129,31 @@ class BoundedControl:
         return value
 
 
+class FreshReceive:
+    """ur_rtde's ``RTDEReceiveInterface`` whose ``isConnected()`` is also false once the
+    controller's timestamp has not advanced for ``stale_after_s`` (latched: the episode that
+    saw it ends as a lost controller). Everything else passes through."""
+
+    def __init__(self, receive, stale_after_s: float = STALE_AFTER_S):
+        self._receive, self.stale_after_s = receive, stale_after_s
+        self._stamp: float | None = None
+        self._since = time.monotonic()
+        self._stale = False
+
+    def isConnected(self) -> bool:
+        if self._stale or not self._receive.isConnected():
+            return False
+        stamp, now = self._receive.getTimestamp(), time.monotonic()
+        if stamp != self._stamp:
+            self._stamp, self._since = stamp, now
+        elif now - self._since > self.stale_after_s:
+            self._stale = True
+        return not self._stale
+
+    def __getattr__(self, name: str):
+        return getattr(self._receive, name)
+
+
 class URRTDEBackend:
     """``.control`` / ``.receive`` / ``.dashboard`` / ``.gripper`` on a real controller.
 
@@ -150,7 +183,7 @@ class URRTDEBackend:
         opened = [self.dashboard]
         try:
             probe_rtde(host, connect_timeout_ms / 1000)
-            self.receive = rtde_receive.RTDEReceiveInterface(host, frequency_hz, rt_priority=rt_priority)
+            self.receive = FreshReceive(rtde_receive.RTDEReceiveInterface(host, frequency_hz, rt_priority=rt_priority))
             opened.append(self.receive)
             self.control = BoundedControl(rtde_control.RTDEControlInterface(host, frequency_hz,
                                                                             rt_priority=rt_priority))

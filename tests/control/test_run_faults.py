@@ -4,19 +4,16 @@ stop, SIGINT / SIGTERM, a refused servoStop, bad flags. Each ends within a bound
 exit code, one line of ours on stderr and the episode's record (``episode.json``, ``summary.json``)."""
 
 import contextlib
-import json
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import rtde_receive
 from support.cells import make_cell
+from support.runs import exit_code, recorded, run_process, stderr_line, wait_for_steps
 from support.twin_server import free_loopback_host, start_twin_server
 from support.video import write_video
 
@@ -25,9 +22,6 @@ from reconvla_ur5.control.config import MAX_K, load_config
 from reconvla_ur5.robot import interface as ur
 from reconvla_ur5.robot.arm import CONTROLLER_LOST, RobotFault, make_arm
 from reconvla_ur5.robot.ur_rtde_backend import URRTDEBackend
-
-REPO = Path(__file__).resolve().parents[2]
-EXIT_S = 10.0  # from the fault or signal to the process's exit (measured: about 3 s)
 
 
 @pytest.fixture(scope="module")
@@ -66,58 +60,6 @@ def server():
     """One twin-server for the tests that leave it running (each run reuploads its script)."""
     with start_twin_server(free_loopback_host(), series="cb", extra_args=("--gripper",)) as srv:
         yield srv
-
-
-@contextlib.contextmanager
-def run_process(cell, host, out, max_steps, config="ur5.toml"):
-    """``reconvla-ur5 run`` on ``host`` in a subprocess (stdin empty, stdout / stderr to files
-    beside ``out``); killed on leaving if still running."""
-    cmd = [sys.executable, "-m", "reconvla_ur5.cli", "run", "--config", str(cell / config), "--host", host,
-           "--max-steps", str(max_steps), "--out", str(out), "--quiet"]
-    with open(out.with_suffix(".stdout"), "w") as stdout, open(out.with_suffix(".stderr"), "w") as stderr:
-        proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr)
-        try:
-            yield proc
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-
-
-def stderr_line(out) -> str:
-    """Our one line on stderr (ur_rtde's own chatter on a lost connection aside); no traceback."""
-    text = out.with_suffix(".stderr").read_text()
-    ours = [line for line in text.splitlines() if line.startswith("reconvla-ur5")]
-    assert "Traceback" not in text and len(ours) == 1, text
-    return ours[0]
-
-
-def wait_for_steps(proc, out, n, timeout_s=60.0) -> None:
-    """Until the running episode has recorded ``n`` steps."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, out.with_suffix(".stderr").read_text()
-        steps = list(out.glob("episodes/*/steps.jsonl"))
-        if steps and len(steps[0].read_text().splitlines()) >= n:
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"fewer than {n} steps within {timeout_s} s")
-
-
-def exit_code(proc, within_s: float = EXIT_S) -> int:
-    """The process's exit code, which must come within ``within_s``."""
-    try:
-        return proc.wait(timeout=within_s)
-    except subprocess.TimeoutExpired:
-        raise AssertionError(f"still running after {within_s} s") from None
-
-
-def recorded(out) -> tuple[dict, dict]:
-    """``(episode.json, the summary's entry)`` of the run's one episode."""
-    summary = json.loads((out / "summary.json").read_text())
-    assert len(summary["episodes"]) == 1
-    ep = summary["episodes"][0]
-    return json.loads((Path(ep["episode_dir"]) / "episode.json").read_text()), ep
 
 
 @pytest.mark.parametrize("config, steps", [("ur5.toml", 3), ("ur5-halt.toml", 1)],

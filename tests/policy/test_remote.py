@@ -253,8 +253,8 @@ def test_reduced_pi0_served_from_its_folder_decides_like_the_in_process_adapter(
 
 # ---------------------------------------------------------------------------- 3. kill -9 mid-episode
 def test_kill_9_of_the_server_mid_episode_ends_it_cleanly(cell, tmp_path):
-    """``run`` exits 0: the episode is over and recorded, its end_reason says the policy
-    server was lost (a lost server is an episode's outcome, like a protective stop)."""
+    """``run`` exits 4 (the loop could not act): the episode is over and recorded, its
+    end_reason says the policy server was lost."""
     proc = PolicyServerProcess(cell / "sim.toml")  # starts alongside `run`, which retries its connection
     cfg = write_remote_toml(cell, tmp_path / "remote.toml", proc.port, connect_timeout_s=90.0, timeout_s=4.0)
     out = tmp_path / "out"
@@ -279,7 +279,7 @@ def test_kill_9_of_the_server_mid_episode_ends_it_cleanly(cell, tmp_path):
             run.kill()
             run.wait()
         proc.stop()
-    assert run.returncode == 0, stderr
+    assert run.returncode == 4, stderr  # the loop could not act: jobs/run.py's exit codes
     assert ended_after < 60 and "Traceback" not in stderr, stderr
     episode = json.loads((folder / "episode.json").read_text())
     reason = episode["end_reason"]

@@ -146,3 +146,32 @@ def test_urcap_server_only_binds_loopback():
 
     with pytest.raises(ValueError, match="loopback"):
         URCapServer(object(), "0.0.0.0", 0)
+
+
+def test_urcap_server_outlives_a_client_reset_mid_reply():
+    """A client reset while its replies are being sent (a cut link, tests/faults) must not end
+    the serving thread: the next client is answered."""
+    import socket
+    import struct
+
+    from reconvla_ur5.robot.robotiq import URCapServer
+
+    class Idle:
+        def is_active(self):
+            return True
+
+    server = URCapServer(Idle(), "127.0.0.1", 0)
+    try:
+        for _ in range(3):  # one reset may land between two replies; a few make a failed send certain
+            sock = socket.create_connection(server.address)
+            sock.sendall(b"GET STA\n" * 20000)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+            sock.close()  # RST, replies unread
+        g = RobotiqGripper(*server.address)
+        g.connect()
+        try:
+            assert g.is_active()
+        finally:
+            g.disconnect()
+    finally:
+        server.close()

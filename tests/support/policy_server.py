@@ -44,9 +44,13 @@ def free_port(host: str = "127.0.0.1") -> int:
         return sock.getsockname()[1]
 
 
-def serve_command(config: Path, host: str, port: int, token: str | None = None, *extra: str) -> list[str]:
-    cmd = [sys.executable, "-m", "reconvla_ur5.cli", "serve-policy", "--config", str(config), "--host", host,
-           "--port", str(port)]
+SERVE_POLICY = (sys.executable, "-m", "reconvla_ur5.cli", "serve-policy")
+
+
+def serve_command(config: Path, host: str, port: int, token: str | None = None, *extra: str,
+                  program: tuple[str, ...] = SERVE_POLICY) -> list[str]:
+    """``program`` (``serve-policy`` unless given: ``support.faulty_policy_server``) with its flags."""
+    cmd = [*program, "--config", str(config), "--host", host, "--port", str(port)]
     return cmd + (["--token", token] if token is not None else []) + list(extra)
 
 
@@ -54,8 +58,9 @@ class PolicyServerProcess:
     """A ``serve-policy`` subprocess on ``host:port``; started on construction."""
 
     def __init__(self, config: Path, *, host: str = "127.0.0.1", port: int | None = None, token: str | None = None,
-                 extra_args: tuple[str, ...] = ()):
+                 extra_args: tuple[str, ...] = (), program: tuple[str, ...] = SERVE_POLICY):
         self.config, self.host, self.token, self.extra_args = Path(config), host, token, tuple(extra_args)
+        self.program = tuple(program)
         self.port = free_port(host) if port is None else port
         self.output: list[str] = []
         self.process: subprocess.Popen | None = None
@@ -69,7 +74,8 @@ class PolicyServerProcess:
         env = dict(os.environ, PYTHONUNBUFFERED="1", CUDA_VISIBLE_DEVICES="")
         env.setdefault("MUJOCO_GL", "egl")
         self.output = []
-        self.process = subprocess.Popen(serve_command(self.config, self.host, self.port, self.token, *self.extra_args),
+        self.process = subprocess.Popen(serve_command(self.config, self.host, self.port, self.token, *self.extra_args,
+                                                      program=self.program),
                                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
 
     def wait_ready(self, timeout_s: float = 90.0) -> "PolicyServerProcess":

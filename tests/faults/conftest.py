@@ -1,0 +1,169 @@
+"""The fault suite's cell, its shared twin-server, the arm monitor and the repeat option.
+
+``--fault-runs N`` runs every fault N times (run 0 is the CI run; the others are marked
+``slow``, 10 runs in all by default with ``-m slow``); ``bench/faults.py`` counts them.
+"""
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+from support.cells import make_cell
+from support.twin_server import free_loopback_host, start_twin_server
+from support.video import write_video
+
+from reconvla_ur5.robot import interface as ur
+from reconvla_ur5.robot.arm import AT_REST_M_S, AT_REST_RAD_S
+
+SLOW_RUNS = 10
+
+
+def pytest_addoption(parser):
+    parser.addoption("--fault-runs", type=int, default=None, help="repeat each fault test N times (tests/faults)")
+
+
+def pytest_generate_tests(metafunc):
+    if "fault_run" in metafunc.fixturenames:
+        n = metafunc.config.getoption("fault_runs") or SLOW_RUNS
+        metafunc.parametrize("fault_run", [pytest.param(0, id="run0")] +
+                             [pytest.param(i, id=f"run{i}", marks=pytest.mark.slow) for i in range(1, n)])
+
+
+CAMERA = '[cameras.{name}]\nsource = "{name}.avi"\nwidth = 64\nheight = 64\nfps = 30\nloop = true\n'
+CONFIG = """[robot]
+kind = "ur5"
+host = "127.0.0.1"
+[servo]
+rate_hz = 125.0
+controller_watchdog_hz = 2.0
+[policy]
+kind = "compact"
+checkpoint = "ckpt"
+[reliability]
+mode = "cqr"
+k = 3
+cqr = "cqr"
+smd = "smd"
+[loop]
+max_frame_age_s = 2.0
+max_hold_steps = 5
+"""
+
+
+def write_config(cell, name: str, *, policy: str | None = None, scene_camera: str | None = None,
+                 max_frame_age_s: float = 2.0):
+    """``cell / name``: the fault cell (configs/ur5.toml's shape: controller watchdog at 2 Hz,
+    video-file cameras), with another ``[policy]`` body or scene camera when given."""
+    text = CONFIG.replace("max_frame_age_s = 2.0", f"max_frame_age_s = {max_frame_age_s}")
+    if policy is not None:
+        text = text.replace('kind = "compact"\ncheckpoint = "ckpt"\n', policy)
+    text += scene_camera or CAMERA.format(name="scene")
+    text += CAMERA.format(name="wrist")
+    (cell / name).write_text(text)
+    return name
+
+
+@pytest.fixture(scope="session")
+def cell(tmp_path_factory):
+    """The small random cell of ``support.cells`` as a ur5 cell, cameras from looping video files;
+    ``ckpt-nan`` is its checkpoint with one weight NaN, ``ur5-camera-dies.toml``
+    its scene camera a file that ends after 2 s."""
+    root = make_cell(tmp_path_factory.mktemp("faults-cell"))
+    for cam in ("scene", "wrist"):
+        write_video(root / f"{cam}.avi", n_frames=20, size=(64, 64), fps=30.0)
+    write_config(root, "ur5.toml")
+    from reconvla_ur5.policy.compact import CompactFlowPolicy
+
+    policy = CompactFlowPolicy.from_checkpoint(root / "ckpt")
+    with torch.no_grad():
+        next(policy.model.parameters()).view(-1)[0] = float("nan")
+    policy.save(root / "ckpt-nan")
+    write_config(root, "ur5-nan-ckpt.toml", policy='kind = "compact"\ncheckpoint = "ckpt-nan"\n')
+    # A scene camera of 2 s that does not loop: then it delivers nothing, as an unplugged one.
+    write_video(root / "scene-2s.avi", n_frames=60, size=(64, 64), fps=30.0)
+    write_config(root, "ur5-camera-dies.toml", max_frame_age_s=0.3, scene_camera=CAMERA.format(name="scene").replace(
+        '"scene.avi"', '"scene-2s.avi"').replace("loop = true", "loop = false"))
+    return root
+
+
+@pytest.fixture
+def remote_config(cell):
+    """``remote_config(port)``: the cell's configuration with its policy served on ``port``."""
+    return lambda port: write_config(cell, f"ur5-remote-{port}.toml", policy=(
+        f'kind = "remote"\nhost = "127.0.0.1"\nport = {port}\ntimeout_s = 1.0\nconnect_timeout_s = 60.0\n'))
+
+
+@pytest.fixture(scope="session")
+def server():
+    """One twin-server for the faults that leave it running (each run reuploads its script)."""
+    with start_twin_server(free_loopback_host(), series="cb", extra_args=("--gripper",)) as srv:
+        yield srv
+
+
+class ArmMonitor:
+    """A separate ur_rtde ``RTDEReceiveInterface`` on the controller, sampled every 2 ms in a
+    thread: ``(monotonic s, |v_tcp| m/s, max |qd| rad/s, runtime state, protective stop)``."""
+
+    def __init__(self, host: str):
+        import rtde_receive
+
+        self.receive = rtde_receive.RTDEReceiveInterface(host)
+        self.samples: list[tuple[float, float, float, int, bool]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        r = self.receive
+        while not self._stop.wait(0.002):
+            if not r.isConnected():  # ur_rtde gave up on a silent controller: its getters repeat the last state
+                continue
+            v, qd = r.getActualTCPSpeed(), r.getActualQd()
+            self.samples.append((time.monotonic(), math.hypot(*v[:3]), max(abs(x) for x in qd),
+                                 r.getRuntimeState(), r.isProtectiveStopped()))
+
+    @staticmethod
+    def moving(sample) -> bool:
+        return sample[1] >= AT_REST_M_S or sample[2] >= AT_REST_RAD_S
+
+    def moved_between(self, t0: float, t1: float) -> bool:
+        return any(self.moving(s) for s in self.samples if t0 <= s[0] <= t1)
+
+    def stopped_after(self, t0: float, t1: float | None = None) -> float:
+        """Seconds from ``t0`` to the end of the arm's last motion before ``t1`` (0: it never
+        moved after ``t0``); the arm must be seen at rest after it."""
+        t1 = time.monotonic() if t1 is None else t1
+        window = [s for s in self.samples if t0 <= s[0] <= t1]
+        assert window and not self.moving(window[-1]), f"the arm still moves at the end of the window: {window[-1:]}"
+        last = [s[0] for s in window if self.moving(s)]
+        return (last[-1] - t0) if last else 0.0
+
+    def at_rest(self) -> bool:
+        r = self.receive
+        return bool(np.linalg.norm(r.getActualTCPSpeed()[:3]) < AT_REST_M_S
+                    and max(abs(x) for x in r.getActualQd()) < AT_REST_RAD_S)
+
+    def program_stopped(self) -> bool:
+        return self.receive.getRuntimeState() != ur.RUNTIME_STATE_PLAYING
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(1.0)
+        self.receive.disconnect()
+
+
+@pytest.fixture
+def monitor():
+    """``monitor(host)`` opens an :class:`ArmMonitor` (closed after the test)."""
+    opened = []
+
+    def open_(host: str) -> ArmMonitor:
+        opened.append(ArmMonitor(host))
+        return opened[-1]
+
+    yield open_
+    for m in opened:
+        m.close()
