@@ -26,11 +26,15 @@ REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout: configs/, tasks
 def read_toml(path: str | Path, what: str = "file") -> dict:
     """The parsed TOML at ``path``; ``ValueError`` naming the file when it is missing or malformed."""
     path = Path(path)
-    if not path.is_file():
+    try:
+        found = path.is_file()
+    except OSError as err:  # a name too long for the file system
+        raise ValueError(f"{path}: {what}: {err.strerror}") from None
+    if not found:
         raise ValueError(f"{path}: {what} not found")
     try:
         return tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+    except (ValueError, UnicodeDecodeError, RecursionError) as err:  # also [[[[…]]]], a 5000-digit number
         raise ValueError(f"{path}: not valid TOML ({err})") from None
 
 

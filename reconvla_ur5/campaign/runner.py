@@ -36,10 +36,13 @@ SCORES_JSON = "scores.json"
 def base_config(spec_json: dict):
     """The spec's loop configuration with its ``[overrides]`` applied (a bad key is a
     ``ValueError`` naming the spec and the section)."""
-    from reconvla_ur5.control.config import load_config
+    from reconvla_ur5.control.config import _SECTIONS, load_config, toml_values
 
     cfg = load_config(spec_json["config"])
     for section, values in spec_json.get("overrides", {}).items():
+        source = spec_json["source"]
+        # Checked as the same table in a configuration file would be (types, finite numbers).
+        values = toml_values(_SECTIONS[section], values, source, section, Path(source).parent, f"overrides.{section}")
         try:
             cfg = cfg.replace(section, **values)
         except ValueError as err:

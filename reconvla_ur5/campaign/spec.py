@@ -65,7 +65,7 @@ _KEYS = {"name", "experiment", "description", "seed", "trials", "config", "k", "
 BASELINE_DIMS = ("pose", "all")
 DEFAULT_AGGREGATIONS = ("max", "final")  # the spec's rule (max) and the paper's real-robot rule (final)
 OVERRIDABLE = ("servo", "safety", "loop")  # reliability / robot / policy come from the grid and the config
-_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*\Z")  # \Z: "$" would let a trailing newline through
 
 
 @dataclass(frozen=True)
@@ -182,11 +182,16 @@ def load_spec(path: str | Path) -> CampaignSpec:
     k = None if "k" not in data else _int(f"{where}: k", data["k"], 1)
     max_steps = None if "max_steps" not in data else _int(f"{where}: max_steps", data["max_steps"], 1)
     config = data.get("config", "../configs/sim.toml")
-    if not isinstance(config, str):
+    if not isinstance(config, str) or "\x00" in config:  # NUL: Path.resolve's error would name no file
         raise ValueError(f"{where}: config: expected a path string, got {config!r}")
-    config_path = (path.resolve().parent / config).resolve()
-    if not config_path.is_file():
-        raise ValueError(f"{where}: config: {config_path} not found")
+    try:
+        config_path = (path.resolve().parent / config).resolve()
+        found = config_path.is_file()
+    except OSError as err:  # a name too long for the file system
+        raise ValueError(f"{where}: config: {err.strerror}: {config!r}") from None
+    if not found:  # repr when the name holds a newline: the message stays one line
+        shown = config_path if str(config_path).isprintable() else repr(str(config_path))
+        raise ValueError(f"{where}: config: {shown} not found")
     tables = data.get("tables", list(DEFAULT_TABLES[experiment]))
     if not isinstance(tables, list) or any(t not in TABLES for t in tables):
         raise ValueError(f"{where}: tables: expected a list of {TABLES}, got {tables!r}")
@@ -230,8 +235,8 @@ def load_spec(path: str | Path) -> CampaignSpec:
         raise ValueError(f"{where}: scorers: expected a table [scorers] of name = folder")
     scorers = {}
     for key, folder in scorers_raw.items():
-        if not _NAME.match(key) or not isinstance(folder, str):
-            raise ValueError(f"{where}: [scorers] {key}: expected name = \"folder\"")
+        if not _NAME.match(key) or not isinstance(folder, str) or "\x00" in folder:
+            raise ValueError(f"{where}: [scorers] {key!r}: expected name = \"folder\"")
         scorers[key] = (path.resolve().parent / folder).resolve()
     overrides = data.get("overrides", {})
     if not isinstance(overrides, dict) or any(not isinstance(v, dict) for v in overrides.values()):

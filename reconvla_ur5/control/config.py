@@ -196,8 +196,18 @@ class LoopConfig:
         for value in (*s.workspace_min_m, *s.workspace_max_m):
             _check_number(where, "safety", "workspace_min_m/max_m", value, -MAX_REACH_M, MAX_REACH_M,
                           unit="m (the UR5's reach from the base)")
-        _check_number(where, "safety.envelope", "max_radius_m", s.envelope.max_radius_m, 0.0, MAX_REACH_M,
+        e = s.envelope
+        _check_number(where, "safety.envelope", "max_radius_m", e.max_radius_m, 0.0, MAX_REACH_M,
                       low_open=True, unit="m (the UR5's reach from the base)")
+        # check_sendable compares against these: a NaN or infinite bound would switch its check off.
+        _check_number(where, "safety.envelope", "min_z_m", e.min_z_m, -MAX_REACH_M, MAX_REACH_M,
+                      unit="m (the UR5's reach from the base)")
+        for name in ("max_speed", "max_acceleration"):
+            _check_number(where, "safety.envelope", name, getattr(e, name), 0.0, low_open=True)
+        for name in ("servo_time_s", "lookahead_s", "gain"):
+            low, high = getattr(e, name)
+            _check_number(where, "safety.envelope", f"{name}[0]", low, 0.0)
+            _check_number(where, "safety.envelope", f"{name}[1]", high, low)
         if len(self.kinematics.tcp_offset) != 6:
             raise ValueError(f"{where}: [kinematics] tcp_offset: expected 6 numbers [x, y, z, rx, ry, rz]")
         for value in self.kinematics.tcp_offset:
@@ -246,27 +256,48 @@ _PATH_KEYS = {("policy", "checkpoint"), ("reliability", "cqr"), ("reliability", 
 
 
 def _build(cls, values: dict, where: str, section: str, base_dir: Path):
-    if not isinstance(values, dict):
-        raise ValueError(f"{where}: [{section}] must be a table")
-    known = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - set(known))
-    if unknown:
-        raise ValueError(f"{where}: [{section}] unknown key(s) {unknown}; expected some of {sorted(known)}")
-    kwargs = {}
-    for key, value in values.items():
-        if not _fits(known[key].type, value):
-            raise ValueError(f"{where}: [{section}] {key}: expected {known[key].type}, got {value!r}")
-        if (section, key) in _PATH_KEYS and value is not None:
-            value = (base_dir / value).resolve()
-        elif isinstance(value, list):
-            value = tuple(value)
-        if section == "safety" and key == "envelope":
-            value = _build(Envelope, value, where, "safety.envelope", base_dir)
-        kwargs[key] = value
+    kwargs = toml_values(cls, values, where, section, base_dir)
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{where}: [{section}] {err}") from None
+
+
+def toml_values(cls, values: dict, where: str, section: str, base_dir: Path, label: str | None = None) -> dict:
+    """The keyword arguments of ``cls`` from one TOML table ``values`` of ``section``: keys and
+    types checked, numbers finite, paths resolved against ``base_dir``, lists made tuples.
+    ``label`` names the table in messages (default ``section``; a campaign spec's overrides)."""
+    label = label or section
+    if not isinstance(values, dict):
+        raise ValueError(f"{where}: [{label}] must be a table")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ValueError(f"{where}: [{label}] unknown key(s) {unknown}; expected some of {sorted(known)}")
+    kwargs = {}
+    for key, value in values.items():
+        if not _fits(known[key].type, value):
+            raise ValueError(f"{where}: [{label}] {key}: expected {known[key].type}, got {value!r}")
+        # TOML has nan and inf; no key of this file means anything by them (docs/conventions.md).
+        if any(isinstance(v, float) and not math.isfinite(v) for v in (value if isinstance(value, list) else [value])):
+            raise ValueError(f"{where}: [{label}] {key}: expected finite numbers, got {value!r}")
+        if (section, key) in _PATH_KEYS and value is not None:
+            value = _resolve(base_dir, value, f"{where}: [{label}] {key}")
+        elif isinstance(value, list):
+            value = tuple(value)
+        if section == "safety" and key == "envelope":
+            value = _build(Envelope, value, where, f"{label}.envelope", base_dir)
+        kwargs[key] = value
+    return kwargs
+
+
+def _resolve(base_dir: Path, value: str, where: str) -> Path:
+    if "\x00" in value:  # Path.resolve's "embedded null byte" would name neither file nor key
+        raise ValueError(f"{where}: expected a path, got {value!r} (a NUL character)")
+    try:
+        return (base_dir / value).resolve()
+    except OSError as err:  # a name too long for the file system
+        raise ValueError(f"{where}: {err.strerror}: {value!r}") from None
 
 
 _SECTIONS = {"robot": RobotConfig, "servo": ServoConfig, "kinematics": KinematicsConfig,
@@ -289,7 +320,7 @@ def load_config(path: str | Path = DEFAULT_CONFIG) -> LoopConfig:
     cameras = {}
     for name, values in tables.items():
         if isinstance(values, dict) and isinstance(values.get("source"), str) and not values["source"].startswith("/dev/"):
-            values = {**values, "source": str((base_dir / values["source"]).resolve())}
+            values = {**values, "source": str(_resolve(base_dir, values["source"], f"{path}: [cameras.{name}] source"))}
         cameras[name] = _build(CameraConfig, values, str(path), f"cameras.{name}", base_dir)
     cfg = LoopConfig(**kwargs, cameras=cameras, source=str(path))
     cfg.validate()

@@ -43,6 +43,9 @@ def _ints(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers; got {text!r}") from None
 
 
+MAX_GRID = 100_000  # levels of a --taus grid (the default has 101)
+
+
 def _grid(text: str) -> np.ndarray:
     """``start:stop:step`` (stop included) or a comma list of levels."""
     if ":" in text:
@@ -52,6 +55,8 @@ def _grid(text: str) -> np.ndarray:
             raise argparse.ArgumentTypeError(f"expected start:stop:step; got {text!r}") from None
         if step <= 0 or stop < start:
             raise argparse.ArgumentTypeError(f"need step > 0 and stop >= start; got {text!r}")
+        if not (stop - start) / step <= MAX_GRID:  # 0:1:1e-12 would ask numpy for 8 TB (nan: False too)
+            raise argparse.ArgumentTypeError(f"at most {MAX_GRID} levels; got {text!r}")
         return np.round(np.arange(start, stop + step / 2, step), 9)
     return np.asarray(_floats(text))
 
@@ -322,7 +327,7 @@ def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     try:
         return (run_cqr if args.what == "cqr" else run_smd)(args, argv)
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, OSError) as exc:  # OSError: FileNotFoundError, a name too long
         print(f"reconvla-ur5 calibrate {args.what}: error: {exc}", file=sys.stderr)
         return 2
 

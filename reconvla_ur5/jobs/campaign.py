@@ -78,7 +78,7 @@ def main(argv: list[str]) -> int:
                 raise ValueError("--backend ray needs Ray: pip install 'reconvla-ur5[ray]'") from None
         rows = run_campaign(spec, args.out, resume=args.resume, workers=workers, progress=not args.quiet,
                             backend=args.backend, address=args.address)
-    except (ValueError, FileNotFoundError, ConnectionError) as err:
+    except (ValueError, OSError) as err:  # OSError: FileNotFoundError, ConnectionError, a name too long
         print(f"reconvla-ur5 campaign: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

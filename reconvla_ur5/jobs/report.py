@@ -38,7 +38,7 @@ def main(argv: list[str]) -> int:
             report_suite(load_suite(args.claims), args.results, args.doc)
             return 0
         out = build_report(args.dir, args.out, tables, args.holdout)
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, OSError) as err:  # OSError: FileNotFoundError, a name too long
         print(f"reconvla-ur5 report: {err}", file=sys.stderr)
         return 2
     print(f"report: {shown_path(out / 'report.md')}")

@@ -21,7 +21,7 @@ def load_checkpoint(folder: Path):
                                 f"train one with `reconvla-ur5 train-policy` or pass --policy")
     try:
         fmt = json.loads(cfg.read_text()).get("format")
-    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as exc:
+    except (ValueError, UnicodeDecodeError, AttributeError, RecursionError) as exc:  # also [[[[…]]]], 5000 digits
         raise ValueError(f"{cfg}: not a JSON object ({exc})") from None
     if fmt == CHECKPOINT_FORMAT:
         return CompactFlowPolicy.from_checkpoint(folder)

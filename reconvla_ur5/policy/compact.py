@@ -759,7 +759,7 @@ class CompactFlowPolicy:
         cfg_path = folder / CONFIG_FILE
         try:
             data = json.loads(cfg_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        except (ValueError, UnicodeDecodeError, RecursionError) as err:  # ValueError: also a 5000-digit number
             raise ValueError(f"{cfg_path}: not valid JSON ({err})") from None
         if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{cfg_path}: field 'format' must be {CHECKPOINT_FORMAT!r}")
@@ -777,6 +777,24 @@ class CompactFlowPolicy:
         bad = sorted(k for k, v in tensors.items() if not torch.isfinite(v).all())
         if bad:
             raise ValueError(f"{weights_path}: tensor(s) {bad[:5]} hold NaN or infinite values")
+        # The sizes in config.json are checked against the tensors before anything is allocated:
+        # a corrupt size (vocab_buckets 1e9) would otherwise ask torch for hundreds of GB. Each
+        # layer holds tensors, so more layers than tensors cannot match (and would take long to build).
+        if max(config.expert_layers, len(config.conv_channels)) > len(tensors):
+            raise ValueError(f"{weights_path}: does not match {cfg_path}: its {len(tensors)} tensors cannot hold "
+                             f"{config.expert_layers} expert layers and {len(config.conv_channels)} conv layers")
+        try:
+            with torch.device("meta"):
+                shapes = {k: tuple(v.shape) for k, v in CompactFlowModel(config).state_dict().items()}
+        except (TypeError, RuntimeError, OverflowError) as err:  # a size torch cannot describe (2**63)
+            raise ValueError(f"{cfg_path} 'model': sizes out of range: {str(err).splitlines()[0]}") from None
+        shapes.update({k: tuple(v.shape) for k, v in Normalizer.identity(config).tensors().items()})
+        missing, unexpected = sorted(set(shapes) - set(tensors)), sorted(set(tensors) - set(shapes))
+        wrong = [f"{k} {tuple(tensors[k].shape)} (expected {shapes[k]})" for k in sorted(shapes)
+                 if k in tensors and tuple(tensors[k].shape) != shapes[k]]
+        if missing or unexpected or wrong:
+            raise ValueError(f"{weights_path}: does not match {cfg_path} — missing {missing[:5]}, "
+                             f"unexpected {unexpected[:5]}, wrong shape {wrong[:3]}")
         policy = cls(config, num_threads=num_threads, fast=fast)
         norm_keys = set(policy.normalizer.tensors())
         missing = sorted(norm_keys - set(tensors))

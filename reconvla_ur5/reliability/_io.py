@@ -53,7 +53,7 @@ def load_artifact(folder, stem: str, kind: str, required: tuple[str, ...]
             raise ValueError(f"{p}: missing; expected a {kind} artifact saved by {kind}.save()")
     try:
         config = json.loads(json_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:  # also [[[[…]]]], a 5000-digit number
         raise ValueError(f"{json_path}: not valid JSON ({exc})") from None
     if not isinstance(config, dict) or config.get("kind") != kind:
         raise ValueError(f"{json_path}: field 'kind' must be {kind!r}; "

@@ -55,7 +55,10 @@ _ARTIFACT = "cqr"
 
 
 def _dims_list(dims: int | Sequence[int]) -> list[int]:
-    idx = list(range(dims)) if isinstance(dims, (int, np.integer)) else [int(i) for i in dims]
+    if isinstance(dims, (int, np.integer)) and not 0 < dims <= ACTION_DIM:  # before range(2**40) fills the memory
+        idx = []
+    else:
+        idx = list(range(dims)) if isinstance(dims, (int, np.integer)) else [int(i) for i in dims]
     if not idx or len(set(idx)) != len(idx) or min(idx) < 0 or max(idx) >= ACTION_DIM:
         raise ValueError(f"dims must select distinct action components in 0..{ACTION_DIM - 1}; "
                          f"got {dims!r}")
@@ -474,17 +477,26 @@ class CQR:
             width = int(cfg["feature_width"])
             if width < 1:
                 raise ValueError(f"feature_width must be positive; got {width}")
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: int(Infinity)
             raise ValueError(f"{source}: {exc}") from None
-        model = _QuantileMLP(width, self.hidden, len(self.taus), self._n_dims)
         st_path = Path(folder) / f"{_ARTIFACT}.safetensors"
-        expected = model.state_dict()
+        # The sizes in the JSON are checked against the tensors before anything is allocated:
+        # a corrupt width (1e9) would otherwise ask torch for hundreds of GB.
+        if len(self.hidden) > len(arrays):  # each layer holds tensors; a million would take long to build
+            raise ValueError(f"{source}: field 'hidden' has {len(self.hidden)} layers; "
+                             f"{st_path.name} holds {len(arrays)} tensors")
+        try:
+            with torch.device("meta"):
+                expected = _QuantileMLP(width, self.hidden, len(self.taus), self._n_dims).state_dict()
+        except (TypeError, RuntimeError, OverflowError) as exc:  # a size torch cannot describe (2**63)
+            raise ValueError(f"{source}: fields 'feature_width' / 'hidden' out of range: "
+                             f"{str(exc).splitlines()[0]}") from None
         extra = sorted(set(arrays) - set(expected))
         if extra:
             raise ValueError(f"{st_path}: unexpected tensor(s) {', '.join(extra)}")
-        model.load_state_dict({k: torch.from_numpy(expect_array(arrays, k, tuple(v.shape),
-                                                                st_path).astype(np.float32))
-                               for k, v in expected.items()})
+        checked = {k: expect_array(arrays, k, tuple(v.shape), st_path) for k, v in expected.items()}
+        model = _QuantileMLP(width, self.hidden, len(self.taus), self._n_dims)
+        model.load_state_dict({k: torch.from_numpy(a.astype(np.float32)) for k, a in checked.items()})
         model.eval()
         offset = cfg["offset"]
         if offset is not None and not (isinstance(offset, (int, float))

@@ -125,8 +125,9 @@ class SMD:
         d = cfg["width"]
         if not isinstance(d, int) or d < 1:
             raise ValueError(f"{json_path}: field 'width' must be a positive integer; got {d!r}")
-        mean = expect_array(arrays, "mean", (d,), st_path)
-        chol = expect_array(arrays, "chol", (d, d), st_path)
+        # float64 whatever the file holds: numpy's linalg refuses float16 (a TypeError).
+        mean = expect_array(arrays, "mean", (d,), st_path).astype(np.float64)
+        chol = expect_array(arrays, "chol", (d, d), st_path).astype(np.float64)
         if not (np.allclose(chol, np.tril(chol)) and (np.diag(chol) > 0).all()):
             raise ValueError(f"{st_path}: tensor 'chol' is not a lower-triangular Cholesky "
                              f"factor with a positive diagonal")
