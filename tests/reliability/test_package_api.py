@@ -44,6 +44,10 @@ def test_a_submodule_loads_on_first_attribute_access():
     import sys
 
     code = ("import sys, reconvla_ur5.reliability as r; assert 'reconvla_ur5.reliability.metrics' not in sys.modules; "
-            "m = r.metrics; assert m is sys.modules['reconvla_ur5.reliability.metrics'], m; print(m.__name__)")
+            "m = r.metrics; assert m is sys.modules['reconvla_ur5.reliability.metrics'], m; "
+            # the first access of an export caches the object itself (a worker forked from a process
+            # that already holds the cache would never call __getattr__: hence a fresh interpreter)
+            "a = r.youden_threshold; b = r.youden_threshold; "
+            "assert a is b is sys.modules['reconvla_ur5.reliability.smd'].youden_threshold, (a, b); print(m.__name__)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert out.returncode == 0 and out.stdout.strip() == "reconvla_ur5.reliability.metrics", out.stderr
