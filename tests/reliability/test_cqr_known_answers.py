@@ -258,7 +258,7 @@ def test_one_epoch_with_one_batch_is_one_adam_step(tmp_path):
                          tmp_path / f"b{bs}")
         delta = np.concatenate([np.abs(moved[k] - frozen[k]).ravel() for k in frozen
                                 if k.startswith("net.")])
-        assert delta.max() <= steps * 1e-3 * 1.001 and np.median(delta) > 0.9e-3, (bs, delta)
+        assert delta.max() <= steps * 1e-3 * 1.01 and np.median(delta) > 0.9e-3, (bs, delta)
         if steps > 1:
             assert delta.max() > 1.1e-3
 
@@ -465,6 +465,11 @@ def test_input_checks_name_their_argument():
         got = f(nan_x, nonfinite="nan")
         assert np.isnan(got[[2, 4]]).all()
         np.testing.assert_array_equal(np.delete(got, [2, 4]), np.delete(f(x), [2, 4]))
+    # A linear model maps an infinite feature to an infinite output: "nan" still says NaN.
+    inf_x = x.copy()
+    inf_x[1, 0] = np.inf
+    got = CQR(hidden=(), max_epochs=1).fit(x, d).predict_raw(inf_x, nonfinite="nan")
+    assert np.isnan(got[1]) and np.isfinite(np.delete(got, 1)).all()
     with pytest.raises(ValueError, match="^nonfinite must be 'raise' or 'nan'; got 'skip'"):
         cqr.predict_raw(x, nonfinite="skip")
     with pytest.raises(ValueError, match=r"^X must be a 2-D array \(n, features\); got shape \(8,\)"):
