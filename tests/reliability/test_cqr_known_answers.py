@@ -407,10 +407,12 @@ def test_offset_uses_the_score_tau_head_and_covers_exactly_k_calibration_rows():
     np.testing.assert_array_equal(cqr.covers(x_cal, d_cal), residuals <= 0.16 + 1e-12)
 
 
-def test_piw_offset_is_the_order_statistic_of_box_violations():
+@pytest.mark.parametrize("skew", [1.0, -1.0])
+def test_piw_offset_is_the_order_statistic_of_box_violations(skew):
     rng = np.random.default_rng(10)
-    # Skewed residuals: the upper edge dominates the score, so both edges are exercised.
-    x, r = rng.standard_normal((400, 8)).astype(np.float32), rng.exponential(0.01, (400, 3))
+    # Skewed residuals: the upper (skew > 0) or the lower edge dominates the score.
+    x = rng.standard_normal((400, 8)).astype(np.float32)
+    r = skew * rng.exponential(0.01, (400, 3))
     cqr = CQR(variant="piw", target_dims=3, **TINY).fit(x, r)
     x_cal = rng.standard_normal((19, 8)).astype(np.float32)
     q = cqr.predict_quantiles(x_cal)
