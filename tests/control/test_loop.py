@@ -8,6 +8,7 @@ features of the policy's width — both with the real reliability classes.
 """
 
 import dataclasses
+import threading
 import time
 
 import numpy as np
@@ -19,14 +20,15 @@ from reconvla_ur5.camera.twin import twin_cameras
 from reconvla_ur5.control import records as rec
 from reconvla_ur5.control.build import make_loop
 from reconvla_ur5.control.config import load_config
+from reconvla_ur5.control.operator import LoopStatus, Request
 from reconvla_ur5.control.records import EpisodeWriter
+from reconvla_ur5.conventions import state_from_tcp_pose
+from reconvla_ur5.envs.task_env import TaskEnv
 from reconvla_ur5.policy.compact import CompactFlowConfig, CompactFlowPolicy
 from reconvla_ur5.policy.protocol import Candidates
 from reconvla_ur5.reliability.cqr import CQR
 from reconvla_ur5.reliability.smd import SMD, smd_threshold_quantile
 from reconvla_ur5.robot.safety import SafetyConfig, SafetyLayer
-from reconvla_ur5.conventions import state_from_tcp_pose
-from reconvla_ur5.envs.task_env import TaskEnv
 
 TASK = "wipes_near_red_cup"
 MOTION_CALLS = ("servoL", "moveL", "moveJ", "speedL", "speedJ", "servoJ")
@@ -270,6 +272,11 @@ def test_no_motion_command_after_a_halt_while_the_operator_is_asked(tmp_path, po
     finally:
         ep.close()
     assert result.halted_by_smd and result.end_reason.endswith("operator timeout")
+    halt = ep.steps()[-1]
+    # the record and the operator's prompt both say which distance crossed which threshold
+    why = f"SMD {halt['smd']:.3f} > threshold {halt['smd_threshold']:.3f}"
+    assert halt["event"] == rec.EVENT_SMD_HALT and halt["detail"] == why and halt["smd"] > halt["smd_threshold"]
+    assert ep.loop.operator.halt_reason == why and result.end_reason == f"halted_by_smd: {why}; operator timeout"
     calls = ep.log.calls
     stop = calls.index("servoStop")
     assert "servoL" in calls[:stop] and not set(calls[stop:]) & set(MOTION_CALLS)
@@ -277,7 +284,6 @@ def test_no_motion_command_after_a_halt_while_the_operator_is_asked(tmp_path, po
 
 
 def test_operator_resume_lets_the_loop_continue(tmp_path, policy, cqr, smd):
-    import threading
 
     cfg = config(reliability={"mode": "cqr", "k": 3}, safety={"mode": "observe"},
                  loop={"on_halt": "wait", "halt_timeout_s": 5.0})
@@ -295,6 +301,75 @@ def test_operator_resume_lets_the_loop_continue(tmp_path, policy, cqr, smd):
         ep.close()
     # resumed once (the state is still out of distribution, so it halts again), then aborted
     assert result.halts == 2 and result.halted_by_smd and result.end_reason.endswith("operator abort")
+
+
+class OperatorAt:
+    """Presses a panel button at given steps and answers each stop from another thread, the
+    way the panel does; notes the control calls made while the loop waited."""
+
+    def __init__(self, ep, request, at_steps, answers, hold_s):
+        self.ep, self.request, self.at_steps, self.answers, self.hold_s = ep, request, set(at_steps), list(answers), hold_s
+        self.seen = []  # (halt_reason, resume_needs_confirmation, calls made while halted)
+        ep.loop.operator.subscribe(self)
+
+    def __call__(self, record):
+        ch = self.ep.loop.operator
+        if record.step in self.at_steps and record.event is None:
+            ch.request(self.request)
+        elif record.event is not None and record.event.endswith(":operator") and self.answers:
+            threading.Thread(target=self._answer, args=(self.answers.pop(0), len(self.ep.log.calls)),
+                             daemon=True).start()
+
+    def _answer(self, answer, calls_before):
+        ch = self.ep.loop.operator
+        while ch.status != LoopStatus.HALTED:
+            time.sleep(0.01)
+        time.sleep(self.hold_s)  # longer than the decision watchdog: a wait is not a stall
+        self.seen.append((ch.halt_reason, ch.resume_needs_confirmation, self.ep.log.calls[calls_before:]))
+        answer()
+
+
+@pytest.mark.parametrize("request_", [Request.HALT, Request.PAUSE])
+def test_an_operator_halt_or_pause_stops_motion_until_resumed(tmp_path, policy, cqr, smd, request_):
+    cfg = config(reliability={"mode": "cqr", "k": 2}, loop={"decision_timeout_s": 1.0, "halt_timeout_s": 20.0})
+    ep = Episode(cfg, Drift(policy, push_m=(0.0, 0.0, 0.0), scale=0.01), cqr, smd)
+    op = OperatorAt(ep, request_, at_steps=(1, 4), answers=[ep.loop.operator.resume, ep.loop.operator.abort],
+                    hold_s=1.3)
+    try:
+        result = ep.run(tmp_path, max_steps=12)
+    finally:
+        ep.close()
+    event = {Request.HALT: rec.EVENT_OPERATOR_HALT, Request.PAUSE: rec.EVENT_OPERATOR_PAUSE}[request_]
+    steps = ep.steps()
+    stops = [s for s in steps if s["event"] == event]
+    # asked after steps 1 and 4: stopped at steps 2 and 5, resumed once in between, then aborted
+    assert [s["step"] for s in stops] == [2, 5] and all(s["detail"] == f"operator {request_}" for s in stops)
+    assert all(s["reported"] is not None and s["action"] is None for s in stops)
+    assert result.end_reason == f"operator {request_}, then abort" and result.steps == 6
+    assert not result.halted_by_smd and result.halts == 0
+    assert [s["step"] for s in steps] == list(range(6)) and steps[3]["event"] is None
+    # a pause is the operator's own: its resume needs no confirmation; a halt's does
+    assert [(reason, confirm) for reason, confirm, _ in op.seen] == [(f"operator {request_}", request_ == Request.HALT)] * 2
+    for _, _, calls in op.seen:
+        assert not set(calls) & set(MOTION_CALLS)
+    assert "servoL" in ep.log.calls[ep.log.calls.index("servoStop"):]  # motion came back after the resume
+    assert ep.log.calls[-2:] == ["servoStop", "stopScript"]
+
+
+def test_an_operator_abort_ends_the_episode_at_the_next_step(tmp_path, policy, cqr, smd):
+    cfg = config(reliability={"mode": "cqr", "k": 2})
+    ep = Episode(cfg, Drift(policy, push_m=(0.0, 0.0, 0.0), scale=0.01), cqr, smd)
+    OperatorAt(ep, Request.ABORT, at_steps=(2,), answers=[], hold_s=0.0)
+    try:
+        result = ep.run(tmp_path, max_steps=12)
+    finally:
+        ep.close()
+    steps = ep.steps()
+    assert result.end_reason == "aborted by the operator" and result.steps == 4
+    assert steps[-1]["step"] == 3 and steps[-1]["event"] == rec.EVENT_OPERATOR_ABORT
+    assert steps[-1]["detail"] == "operator abort" and steps[-1]["reported"] is not None
+    stop = ep.log.calls.index("servoStop")
+    assert not set(ep.log.calls[stop:]) & set(MOTION_CALLS)
 
 
 def test_nan_candidates_are_never_chosen_and_an_all_nan_decision_holds(tmp_path, policy, cqr, smd):
