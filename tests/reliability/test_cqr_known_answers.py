@@ -575,6 +575,13 @@ def test_load_without_history_gives_an_empty_one(tmp_path):
     ({"offset": float("nan")}, r"cqr\.json: field 'offset' must be a finite number or null"),
     ({"offset": float("inf")}, r"cqr\.json: field 'offset' must be a finite number or null"),
     ({"alpha": None}, r"cqr\.json: float\(\) argument"),
+    # more layers than tensors: refused from the JSON alone; as many as tensors (7 here) is
+    # still a plausible model, so the tensors' shapes decide
+    ({"hidden": [4] * 1000}, r"cqr\.json: field 'hidden' has 1000 layers; cqr\.safetensors holds 7 tensors$"),
+    ({"hidden": [4] * 7}, r"cqr\.safetensors: tensor 'net\.2\.weight' has shape \(1, 4\); expected \(4, 4\)$"),
+    # a size torch cannot describe: torch's own reason, its first line
+    ({"feature_width": 2**63}, r"cqr\.json: fields 'feature_width' / 'hidden' out of range: .*Overflow[^\n]*$"),
+    ({"hidden": [2**63]}, r"cqr\.json: fields 'feature_width' / 'hidden' out of range: .*Overflow[^\n]*$"),
 ])
 def test_load_rejects_bad_configuration(tmp_path, edit, match):
     x, d = _data(100)
