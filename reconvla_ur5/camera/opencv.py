@@ -1,14 +1,18 @@
 """An OpenCV capture in a background thread that keeps only the newest frame.
 
-The source is a device index (``0`` → ``/dev/video0``) or a path (a video file or a V4L2
-device path). Frames are converted to RGB and resized to the configured resolution when the
-source delivers another. A file source is paced at ``fps`` so that it behaves like a camera;
-when it ends (and ``loop`` is off) the last frame simply grows old, which the loop's
-staleness check turns into a hold.
+The source is a device index (``0`` → ``/dev/video0``) or a path: a video file, a V4L2
+device path, or a named pipe that a capture pipeline writes a stream into (``mkfifo``, then
+e.g. ffmpeg or GStreamer writing y4m / MJPEG to it). Frames are converted to RGB and resized
+to the configured resolution when the source delivers another. A file source is paced at
+``fps`` so that it behaves like a camera; when it ends (and ``loop`` is off) the last frame
+simply grows old, which the loop's staleness check turns into a hold. A device or pipe paces
+itself: when it stalls its last frame grows old the same way, and frames count again once it
+delivers.
 """
 
 from __future__ import annotations
 
+import stat
 import threading
 import time
 from pathlib import Path
@@ -30,6 +34,7 @@ class OpenCVCamera:
         self.name, self.source, self.width, self.height, self.fps, self.loop = (
             name, source, int(width), int(height), float(fps), loop)
         self._is_file = isinstance(source, str) and Path(source).is_file()
+        self._is_pipe = isinstance(source, str) and _is_fifo(source)
         self._cap: cv2.VideoCapture | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -41,21 +46,41 @@ class OpenCVCamera:
         return time.monotonic()
 
     def start(self) -> None:
-        if isinstance(self.source, str) and not self._is_file and not self.source.startswith("/dev/"):
-            raise FileNotFoundError(f"camera {self.name!r}: {self.source}: no such video file or device")
-        cap = cv2.VideoCapture(self.source)
-        if not cap.isOpened():
-            raise RuntimeError(f"camera {self.name!r}: OpenCV could not open {self.source!r}")
-        if not self._is_file:
-            cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
-            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
-            cap.set(cv2.CAP_PROP_FPS, self.fps)
-        self._cap = cap
+        if (isinstance(self.source, str) and not (self._is_file or self._is_pipe)
+                and not self.source.startswith("/dev/")):
+            raise FileNotFoundError(f"camera {self.name!r}: {self.source}: no such video file, device or pipe")
+        # Opening a named pipe waits for its writer: that is done on the capture thread, so a
+        # writer that never comes is the first frame's timeout to report, not a hang here.
+        self._cap = None if self._is_pipe else self._open()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f"camera-{self.name}", daemon=True)
         self._thread.start()
 
+    def _open(self) -> cv2.VideoCapture:
+        cap = cv2.VideoCapture(self.source)
+        if not cap.isOpened():
+            raise RuntimeError(f"camera {self.name!r}: OpenCV could not open {self.source!r}")
+        if not (self._is_file or self._is_pipe):
+            cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
+            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
+            cap.set(cv2.CAP_PROP_FPS, self.fps)
+        return cap
+
     def _run(self) -> None:
+        # The thread owns the capture and releases it: a stalled source blocks read(), and
+        # releasing it from another thread under that read would crash OpenCV.
+        try:
+            if self._cap is None:
+                self._cap = self._open()
+            self._capture()
+        except RuntimeError as err:
+            self.error = str(err)
+        finally:
+            if self._cap is not None:
+                self._cap.release()
+                self._cap = None
+
+    def _capture(self) -> None:
         period = 1.0 / self.fps
         seq = 0
         next_t = time.monotonic()
@@ -83,10 +108,16 @@ class OpenCVCamera:
             return self._frame
 
     def stop(self) -> None:
+        """Ends the capture thread, which releases the source; a thread blocked on a stalled
+        source (a daemon) ends once it delivers or the process exits."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
-        if self._cap is not None:
-            self._cap.release()
-            self._cap = None
+
+
+def _is_fifo(path: str) -> bool:
+    try:
+        return stat.S_ISFIFO(Path(path).stat().st_mode)
+    except OSError:
+        return False

@@ -13,7 +13,8 @@ Sections (every key optional; defaults are the dataclasses below)::
                    smd_gate, smd_threshold (overrides the artifact's)
     [loop]         decision_dt_s, actions_per_decision, max_frame_age_s, decision_timeout_s,
                    max_hold_steps, on_halt = "abort" | "wait", halt_timeout_s, cameras
-    [cameras.NAME] source (device index or path), width, height, fps, loop — real cameras only;
+    [cameras.NAME] source (device index, or path: video file, device, named pipe), width, height, fps,
+                   loop — real cameras only;
                    on the twin the cameras are its renderers, named by ``[loop] cameras``.
 
 Relative paths are resolved against the folder of the file that names them. Bad input gets
@@ -119,7 +120,7 @@ class LoopTiming:
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """An OpenCV source (device index, device path or video file), the resolution frames are
+    """An OpenCV source (device index, device path, video file or named pipe), the resolution frames are
     delivered at, the rate, and whether a file restarts at its end."""
 
     source: int | str = 0

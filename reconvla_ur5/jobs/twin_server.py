@@ -5,6 +5,7 @@
 
     reconvla-ur5 twin-server --host 127.0.0.2 --series cb --gripper
     reconvla-ur5 twin-server --host 127.0.0.2 --config configs/sim.toml   # the sim cell's safety
+    kill -USR1 <pid>   # press the emergency stop; kill -USR2 <pid> releases it
 
 A factory-default UR5's safety configuration unless ``--config`` / ``--safety-config`` ask for
 another (:mod:`reconvla_ur5.twin.server.safety_config`).
@@ -95,6 +96,10 @@ def main(argv: list[str]) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     with Twin(clock="wall", control_rate_hz=ur5.CONTROL_RATE_HZ[args.series], limits=safety) as twin:
+        # An arm's emergency-stop button is wired to its controller, not to any port: here a
+        # signal presses it (SIGUSR1) or twists it back out (SIGUSR2; then recover on the dashboard).
+        signal.signal(signal.SIGUSR1, lambda *_: twin.press_emergency_stop())
+        signal.signal(signal.SIGUSR2, lambda *_: twin.release_emergency_stop())
         try:
             server = TwinServer(twin, host=args.host, series=args.series, unlock_delay_s=args.unlock_delay_s,
                                 remote_control=not args.local_control, gripper=args.gripper)

@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from reconvla_ur5.conventions import ACTION_DIM, target_from_action
 from reconvla_ur5.robot import ur5
-from reconvla_ur5.robot.interface import Backend
+from reconvla_ur5.robot.interface import SAFETY_MODE_NAMES, Backend
 from reconvla_ur5.robot.robotiq import GripperError
 from reconvla_ur5.robot.safety import SafetyLayer, SafetyVerdict, UnsafeCommand, check_sendable
 
@@ -174,8 +174,9 @@ class Arm:
         if not self._connected():
             return CONTROLLER_LOST
         try:
-            return (f"safety_mode={self.receive.getSafetyMode()} runtime_state={self.receive.getRuntimeState()} "
-                    f"protective_stopped={self.receive.isProtectiveStopped()}")
+            mode = self.receive.getSafetyMode()
+            return (f"safety_mode={mode} ({SAFETY_MODE_NAMES.get(mode, 'unknown')}) "
+                    f"runtime_state={self.receive.getRuntimeState()} protective_stopped={self.receive.isProtectiveStopped()}")
         except Exception as err:  # the status is diagnostic only; the fault is already known
             return f"status unavailable ({err})"
 

@@ -68,3 +68,40 @@ def test_rendered_camera_stamps_on_the_given_clock():
     assert f.stamp_s == 1.5 and f.seq == 0 and f.image[0, 0, 0] == 7
     t[0] = 2.0
     assert cam.latest().seq == 1 and cam.now_s() - f.stamp_s == 0.5
+
+
+def test_a_pipe_source_stalls_and_comes_back(tmp_path):
+    from support.video import PipeCamera
+
+    feed = PipeCamera(tmp_path / "scene.fifo", size=(32, 32), fps=50.0)
+    cam = OpenCVCamera("scene", str(tmp_path / "scene.fifo"), width=32, height=32, fps=50.0)
+    try:
+        cam.start()
+        wait_for(lambda: cam.latest() is not None and cam.latest().seq >= 5)
+        feed.stall(0.6)
+        time.sleep(0.15)  # frames in flight when the stall began have arrived
+        held = cam.latest()
+        time.sleep(0.3)
+        assert cam.latest().seq == held.seq and cam.now_s() - held.stamp_s >= 0.3  # it grows old
+        wait_for(lambda: cam.latest().seq > held.seq + 5)  # and counts again after the stall
+        after = cam.latest()
+        assert after.stamp_s > held.stamp_s + 0.3 and cam.error is None
+        assert after.image.mean() != held.image.mean()  # new frames, not the held one again
+    finally:
+        cam.stop()
+        feed.close()
+
+
+def test_a_pipe_without_a_writer_starts_and_delivers_nothing(tmp_path):
+    import os
+
+    os.mkfifo(tmp_path / "silent.fifo")
+    cam = OpenCVCamera("scene", str(tmp_path / "silent.fifo"), width=32, height=32, fps=30.0)
+    t0 = time.monotonic()
+    cam.start()  # opening a pipe waits for its writer: not here, on the capture thread
+    assert time.monotonic() - t0 < 1.0
+    time.sleep(0.2)
+    assert cam.latest() is None and cam.error is None
+    cam.stop()
+    with open(tmp_path / "silent.fifo", "wb"):  # the thread's open returns; it sees no stream and ends
+        pass

@@ -54,10 +54,11 @@ max_hold_steps = 5
 
 
 def write_config(cell, name: str, *, policy: str | None = None, scene_camera: str | None = None,
-                 max_frame_age_s: float = 2.0):
+                 max_frame_age_s: float = 2.0, max_hold_steps: int = 5):
     """``cell / name``: the fault cell (configs/ur5.toml's shape: controller watchdog at 2 Hz,
     video-file cameras), with another ``[policy]`` body or scene camera when given."""
     text = CONFIG.replace("max_frame_age_s = 2.0", f"max_frame_age_s = {max_frame_age_s}")
+    text = text.replace("max_hold_steps = 5", f"max_hold_steps = {max_hold_steps}")
     if policy is not None:
         text = text.replace('kind = "compact"\ncheckpoint = "ckpt"\n', policy)
     text += scene_camera or CAMERA.format(name="scene")
@@ -94,6 +95,15 @@ def remote_config(cell):
     """``remote_config(port)``: the cell's configuration with its policy served on ``port``."""
     return lambda port: write_config(cell, f"ur5-remote-{port}.toml", policy=(
         f'kind = "remote"\nhost = "127.0.0.1"\nport = {port}\ntimeout_s = 1.0\nconnect_timeout_s = 60.0\n'))
+
+
+@pytest.fixture
+def pipe_camera_config(cell):
+    """``pipe_camera_config(fifo, name)``: the cell's configuration with its scene camera read
+    from the named pipe ``fifo``, frames stale after 0.3 s and up to 30 holds in a row."""
+    return lambda fifo, name: write_config(
+        cell, name, max_frame_age_s=0.3, max_hold_steps=30,
+        scene_camera=CAMERA.format(name="scene").replace('"scene.avi"', f'"{fifo}"'))
 
 
 @pytest.fixture(scope="session")

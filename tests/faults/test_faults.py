@@ -28,6 +28,7 @@ from support.runs import (
 )
 from support.tcp_proxy import LoopbackProxy
 from support.twin_server import free_loopback_host, start_twin_server
+from support.video import PipeCamera
 
 from reconvla_ur5.robot.arm import CONTROLLER_LOST
 
@@ -174,6 +175,38 @@ def test_power_off(cell, server, tmp_path, monitor, fault_run):
     assert "ended in a robot fault" in stderr_line(out)
 
 
+def test_emergency_stop(cell, tmp_path, monitor, fault_run):
+    # The button is the controller's own input: SIGUSR1 to the twin-server presses it (its own
+    # server, so the shared one is never left stopped).
+    import dashboard_client
+
+    out = tmp_path / "out"
+    with (start_twin_server(free_loopback_host(), series="cb", extra_args=EXTRA_SERVER_ARGS) as srv,
+          run_process(cell, srv.host, out, MAX_STEPS) as proc):
+        arm = monitor(srv.host)
+        wait_for_steps(proc, out, 3)
+        srv.process.send_signal(signal.SIGUSR1)
+        t0 = time.monotonic()
+        assert exit_code(proc) == FAULT_EXIT
+        exit_s = time.monotonic() - t0
+        stop_s = arm.stopped_after(t0)
+        measured("emergency stop", exit_s=exit_s, stop_s=stop_s)
+        assert stop_s <= STOP_BY_LOOP_S and arm.program_stopped() and arm.receive.isEmergencyStopped()
+        dash = dashboard_client.DashboardClient(srv.host)
+        dash.connect()
+        try:  # as PolyScope shows it, and logged with its cause
+            assert dash.safetystatus() == "Safetystatus: ROBOT_EMERGENCY_STOP"
+        finally:
+            dash.disconnect()
+        assert any("Emergency stop: the robot's emergency stop button is pressed" in line for line in srv.output)
+    # Seen at a read ("emergency_stop") or by the servoL it refused ("robot_fault: servoL() returned False ...").
+    episode, entry = recorded(out)
+    assert episode["end_reason"] == entry["end_reason"] and 3 <= entry["steps"] < MAX_STEPS
+    assert entry["end_reason"].startswith(("emergency_stop", "robot_fault: ")), entry["end_reason"]
+    assert "emergency_stop" in entry["end_reason"] or "(ROBOT_EMERGENCY_STOP)" in entry["end_reason"]
+    assert f"ended in a robot fault: {entry['end_reason']}" in stderr_line(out)
+
+
 # ---------------------------------------------------------------- the network
 
 
@@ -218,6 +251,39 @@ def test_camera_dies(cell, server, tmp_path, monitor, fault_run):
     # While held, the target did not move: the arm was brought to rest at the last commanded pose.
     targets = np.array([s["command"]["target_pose"] for s in stale])
     assert np.abs(targets - targets[0]).max() < 1e-9, targets
+
+
+CAMERA_STALL_S = 1.0
+
+
+def test_camera_stalls(cell, server, tmp_path, monitor, pipe_camera_config, fault_run):
+    # The scene camera is a capture pipeline writing into a named pipe. It stalls for 1 s
+    # mid-episode, then delivers again: the loop holds while its frames are stale (> 0.3 s old)
+    # and acts again after, within its hold budget (30 steps here).
+    fifo = tmp_path / "scene.fifo"
+    feed = PipeCamera(fifo, size=(64, 64), fps=30.0)
+    name = pipe_camera_config(fifo, f"ur5-camera-stalls-{fault_run}.toml")
+    out = tmp_path / "out"
+    try:
+        with run_process(cell, server.host, out, 60, config=name) as proc:
+            arm = monitor(server.host)
+            wait_for_steps(proc, out, 5)
+            feed.stall(CAMERA_STALL_S)
+            assert exit_code(proc, within_s=60.0) == 0, out.with_suffix(".stderr").read_text()
+            assert arm.at_rest() and arm.program_stopped()
+    finally:
+        feed.close()
+    steps = steps_recorded(out)
+    events = [s["event"] for s in steps]
+    stale = [i for i, e in enumerate(events) if e == "hold:stale_frame"]
+    assert stale and stale == list(range(stale[0], stale[-1] + 1)), events  # one hold, while it lasted
+    # 1 s of stall less the 0.3 s a frame may age: ≈ 7 steps of 0.1 s (more on a loaded machine)
+    assert 4 <= len(stale) <= 20, events
+    assert events[stale[-1] + 1:] and all(e is None for e in events[stale[-1] + 1:]), events  # it acted again
+    targets = np.array([steps[i]["command"]["target_pose"] for i in stale])
+    assert np.abs(targets - targets[0]).max() < 1e-9, targets  # held the last target meanwhile
+    measured("camera stalls", hold_steps=len(stale))
+    assert_recorded(out, "max_steps", fault_line=False)
 
 
 # ---------------------------------------------------------------- the policy

@@ -96,6 +96,7 @@ class ControlBox:
         self.loaded_program: str | None = None
         self.urp_playing = False
         self.protective_stop_since: float | None = None
+        self._estop_seen = False  # logged once per press
         self._field_update_s: dict[str, float] = {}
         self._watchdog: tuple[str, float] | None = None
         self._streams: list[Stream] = []
@@ -304,9 +305,13 @@ class ControlBox:
             log.warning("Protective stop: %s", self.twin.protective_stop_reason())
         elif not stopped:
             self.protective_stop_since = None
+        estop = self.twin.emergency_stopped()
+        if estop and not self._estop_seen:
+            log.warning("Emergency stop: the robot's emergency stop button is pressed")
+        self._estop_seen = estop
         if self.runtime_state != I.RUNTIME_STATE_PLAYING:
             return
-        if stopped or self.twin.emergency_stopped():
+        if stopped or estop:
             self.stop_program("protective or emergency stop")
         elif not self.twin.program_running():
             self.stop_program("the twin's controller ended the program")
