@@ -370,6 +370,7 @@ class ControlLoop:
         self._emit(r, ep, t_step)
         ep.watchdog.pause()
         answer = self._wait_for_operator(r.detail)
+        self._raise_if_interrupted()
         if answer != Answer.RESUME:
             raise _EndEpisode(f"halted_by_smd: {r.detail}; operator {answer}", smd_halt=True)
         self.arm.resume()
@@ -377,6 +378,7 @@ class ControlLoop:
     def _operator_stop(self, request: Request, r: StepRecord, ep: _Episode, t_step: float) -> None:
         """A panel asked to halt, pause or abort: stop motion before this step commands any,
         record it; abort ends the episode, halt and pause wait for the operator's answer."""
+        self._raise_if_interrupted()
         self.arm.halt()
         ep.queue.clear()
         r.event = {Request.HALT: rec.EVENT_OPERATOR_HALT, Request.PAUSE: rec.EVENT_OPERATOR_PAUSE,
@@ -389,11 +391,17 @@ class ControlLoop:
         ep.watchdog.pause()
         answer = self.operator.wait_for_decision(r.detail, self.timing.halt_timeout_s, keepalive=self.arm.keepalive,
                                                  confirm_resume=request != Request.PAUSE)
+        self._raise_if_interrupted()
         if answer != Answer.RESUME:
             raise _EndEpisode(f"operator {request}, then {answer}")
         self.arm.resume()
 
     # ---------------------------------------------------------------- helpers
+    def _raise_if_interrupted(self) -> None:
+        """A signal reaches a loop off the main thread through its channel (``OperatorChannel.interrupt``)."""
+        if self.operator.interrupted is not None:
+            raise Interrupted(self.operator.interrupted)
+
     def _wait_for_operator(self, reason: str) -> Answer | str:
         if self.timing.on_halt == "abort":
             return "abort (on_halt = abort)"

@@ -182,6 +182,7 @@ class OperatorChannel:
         self.label_trials = False
         self._labels: dict[str, Label] = {}
         self.closed = False
+        self.interrupted: int | None = None  # the signal, once interrupt() is called
         self.stop_motion: Callable[[], None] | None = None  # set by the loop: interrupts the servo stream
 
     # ------------------------------------------------------------------ observers
@@ -259,6 +260,14 @@ class OperatorChannel:
             self.closed = True
             self._cond.notify_all()
         self.abort_run()
+
+    def interrupt(self, signum: int) -> None:
+        """A signal came to a process whose loop runs off the main thread (``run --panel``),
+        where no handler can raise in it: the loop ends its episode as if it had been
+        interrupted there (``control.loop.Interrupted``), at its next step or from a wait, and
+        no further episode starts."""
+        self.interrupted = signum
+        self.close()
 
     def resume(self) -> None:
         self._answer_with(Answer.RESUME)

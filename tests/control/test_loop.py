@@ -303,6 +303,36 @@ def test_operator_resume_lets_the_loop_continue(tmp_path, policy, cqr, smd):
     assert result.halts == 2 and result.halted_by_smd and result.end_reason.endswith("operator abort")
 
 
+@pytest.mark.parametrize("when", ["running", "halted"])
+def test_a_signal_through_the_channel_ends_the_episode_as_interrupted(tmp_path, policy, cqr, smd, when):
+    """``run --panel`` runs the loop off the main thread: a signal reaches it through
+    ``OperatorChannel.interrupt``, running or waiting on an SMD halt, as it would in the main thread."""
+    import signal
+
+    cfg = config(reliability={"mode": "cqr", "k": 3}, safety={"mode": "observe"},
+                 loop={"on_halt": "wait", "halt_timeout_s": 20.0})
+    if when == "halted":  # drifts out of the nominal states: an SMD halt, then a wait
+        ep = Episode(cfg, Drift(policy, push_m=(0.04, 0.0, 0.0)), cqr, smd, task="wipes_near_red_cup_edge")
+    else:
+        ep = Episode(cfg, Drift(policy, push_m=(0.0, 0.0, 0.0), scale=0.01), cqr, smd)
+    ch = ep.loop.operator
+
+    def signal_when(record):
+        if (when == "halted" and record.event == rec.EVENT_SMD_HALT) or (when == "running" and record.step == 2):
+            threading.Timer(0.1, ch.interrupt, args=(signal.SIGTERM,)).start()
+
+    ch.subscribe(signal_when)
+    try:
+        result = ep.run(tmp_path, max_steps=60)
+    finally:
+        ep.close()
+    assert result.end_reason == "interrupted by signal SIGTERM" and ch.run_aborted
+    assert result.halts == (1 if when == "halted" else 0)
+    assert ep.log.calls[-2:] == ["servoStop", "stopScript"]
+    stop = ep.log.calls.index("servoStop")
+    assert not set(ep.log.calls[stop:]) & set(MOTION_CALLS)
+
+
 class OperatorAt:
     """Presses a panel button at given steps and answers each stop from another thread, the
     way the panel does; notes the control calls made while the loop waited."""

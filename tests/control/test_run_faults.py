@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import rtde_receive
 from support.cells import make_cell
+from support.policy_server import free_port
 from support.runs import exit_code, recorded, run_process, stderr_line, wait_for_steps
 from support.twin_server import free_loopback_host, start_twin_server
 from support.video import write_video
@@ -106,6 +107,28 @@ def test_signal_stops_the_arm_and_keeps_the_record(cell, server, tmp_path, sig):
     assert 3 <= entry["steps"] < 400
     assert stderr_line(out).startswith(f"reconvla-ur5 run: interrupted by signal {name}")
     # The loop's ending ran: stopScript stopped the program (a client that only goes away leaves it playing).
+    receive = rtde_receive.RTDEReceiveInterface(server.host)
+    try:
+        assert receive.getRuntimeState() == ur.RUNTIME_STATE_STOPPED
+        assert np.linalg.norm(receive.getActualTCPSpeed()[:3]) < 1e-3
+    finally:
+        receive.disconnect()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_with_the_panel_stops_the_arm_and_keeps_the_record(cell, server, tmp_path, sig):
+    # With --panel the loop runs on the panel's thread: the signal reaches it through the channel.
+    out = tmp_path / "out"
+    panel = ("--panel", "--panel-port", str(free_port()), "--panel-autostart")
+    with run_process(cell, server.host, out, max_steps=400, extra_args=panel) as proc:
+        wait_for_steps(proc, out, 3)
+        proc.send_signal(sig)
+        assert exit_code(proc) == 128 + sig
+    episode, entry = recorded(out)
+    name = signal.Signals(sig).name
+    assert episode["end_reason"] == entry["end_reason"] == f"interrupted by signal {name}"
+    assert 3 <= entry["steps"] < 400
+    assert stderr_line(out) == f"reconvla-ur5 run: interrupted by signal {name}; the arm is stopped"
     receive = rtde_receive.RTDEReceiveInterface(server.host)
     try:
         assert receive.getRuntimeState() == ur.RUNTIME_STATE_STOPPED

@@ -26,11 +26,11 @@ EXIT_S = 10.0  # from the fault or signal to the process's exit (measured: about
 
 
 @contextlib.contextmanager
-def run_process(cell, host, out, max_steps, config="ur5.toml", env=None):
+def run_process(cell, host, out, max_steps, config="ur5.toml", env=None, extra_args=()):
     """``reconvla-ur5 run`` on ``host`` in a subprocess (stdin empty, stdout / stderr to files
-    beside ``out``); killed on leaving if still running."""
+    beside ``out``), with ``extra_args`` after its own; killed on leaving if still running."""
     cmd = [sys.executable, "-m", "reconvla_ur5.cli", "run", "--config", str(cell / config), "--host", host,
-           "--max-steps", str(max_steps), "--out", str(out), "--quiet"]
+           "--max-steps", str(max_steps), "--out", str(out), "--quiet", *extra_args]
     with open(out.with_suffix(".stdout"), "w") as stdout, open(out.with_suffix(".stderr"), "w") as stderr:
         proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr, env=env)
         try:
