@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from support.cells import ur5_config
 from support.twin_server import start_twin_server
 from support.video import write_video
 
@@ -39,40 +40,9 @@ def artifacts(tmp_path):
     smd.save(tmp_path / "smd")
     for cam in ("scene", "wrist"):
         write_video(tmp_path / f"{cam}.avi", n_frames=20, size=(64, 64), fps=30.0)
-    config = f"""
-[robot]
-kind = "ur5"
-host = "{HOST}"
-[servo]
-rate_hz = 125.0
-controller_watchdog_hz = 0.5
-[kinematics]
-base_frame = "base"
-tcp_offset = [0.0, 0.0, 0.145, 0.0, 0.0, 0.0]
-[policy]
-kind = "compact"
-checkpoint = "ckpt"
-[reliability]
-mode = "cqr"
-k = 3
-cqr = "cqr"
-smd = "smd"
-[loop]
-max_frame_age_s = 2.0
-decision_timeout_s = 5.0
-[cameras.scene]
-source = "scene.avi"
-width = 64
-height = 64
-fps = 30
-loop = true
-[cameras.wrist]
-source = "wrist.avi"
-width = 64
-height = 64
-fps = 30
-loop = true
-"""
+    config = ur5_config(host=HOST, servo="controller_watchdog_hz = 0.5\n",
+                        extra='[kinematics]\nbase_frame = "base"\ntcp_offset = [0.0, 0.0, 0.145, 0.0, 0.0, 0.0]\n',
+                        loop="max_frame_age_s = 2.0\ndecision_timeout_s = 5.0\n")
     (tmp_path / "ur5-loopback.toml").write_text(config)
     return tmp_path
 

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 import rtde_receive
-from support.cells import make_cell
+from support.cells import make_cell, ur5_config
 from support.policy_server import free_port
 from support.runs import exit_code, recorded, run_process, stderr_line, wait_for_steps
 from support.twin_server import free_loopback_host, start_twin_server
@@ -31,24 +31,7 @@ def cell(tmp_path_factory):
     root = make_cell(tmp_path_factory.mktemp("cell"))
     for cam in ("scene", "wrist"):
         write_video(root / f"{cam}.avi", n_frames=20, size=(64, 64), fps=30.0)
-    cameras = "".join(f'[cameras.{cam}]\nsource = "{cam}.avi"\nwidth = 64\nheight = 64\nfps = 30\nloop = true\n'
-                      for cam in ("scene", "wrist"))
-    config = f"""[robot]
-kind = "ur5"
-host = "127.0.0.1"
-[servo]
-rate_hz = 125.0
-[policy]
-kind = "compact"
-checkpoint = "ckpt"
-[reliability]
-mode = "cqr"
-k = 3
-cqr = "cqr"
-smd = "smd"
-[loop]
-max_frame_age_s = 2.0
-{cameras}"""
+    config = ur5_config()
     (root / "ur5.toml").write_text(config)
     # Halts at the first step on SMD and waits for an operator who never answers.
     (root / "ur5-halt.toml").write_text(config.replace('smd = "smd"\n', 'smd = "smd"\nsmd_threshold = 1e-6\n')
@@ -94,33 +77,13 @@ def test_protective_stop_exits_with_the_fault_code(cell, tmp_path):
     assert "ended in a robot fault" in stderr_line(out)
 
 
+@pytest.mark.parametrize("panel", [False, True], ids=["", "panel"])
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_signal_stops_the_arm_and_keeps_the_record(cell, server, tmp_path, sig):
-    out = tmp_path / "out"
-    with run_process(cell, server.host, out, max_steps=400) as proc:
-        wait_for_steps(proc, out, 3)
-        proc.send_signal(sig)
-        assert exit_code(proc) == 128 + sig
-    episode, entry = recorded(out)
-    name = signal.Signals(sig).name
-    assert episode["end_reason"] == entry["end_reason"] == f"interrupted by signal {name}"
-    assert 3 <= entry["steps"] < 400
-    assert stderr_line(out).startswith(f"reconvla-ur5 run: interrupted by signal {name}")
-    # The loop's ending ran: stopScript stopped the program (a client that only goes away leaves it playing).
-    receive = rtde_receive.RTDEReceiveInterface(server.host)
-    try:
-        assert receive.getRuntimeState() == ur.RUNTIME_STATE_STOPPED
-        assert np.linalg.norm(receive.getActualTCPSpeed()[:3]) < 1e-3
-    finally:
-        receive.disconnect()
-
-
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_signal_with_the_panel_stops_the_arm_and_keeps_the_record(cell, server, tmp_path, sig):
+def test_signal_stops_the_arm_and_keeps_the_record(cell, server, tmp_path, sig, panel):
     # With --panel the loop runs on the panel's thread: the signal reaches it through the channel.
     out = tmp_path / "out"
-    panel = ("--panel", "--panel-port", str(free_port()), "--panel-autostart")
-    with run_process(cell, server.host, out, max_steps=400, extra_args=panel) as proc:
+    extra = ("--panel", "--panel-port", str(free_port()), "--panel-autostart") if panel else ()
+    with run_process(cell, server.host, out, max_steps=400, extra_args=extra) as proc:
         wait_for_steps(proc, out, 3)
         proc.send_signal(sig)
         assert exit_code(proc) == 128 + sig
@@ -128,7 +91,9 @@ def test_signal_with_the_panel_stops_the_arm_and_keeps_the_record(cell, server, 
     name = signal.Signals(sig).name
     assert episode["end_reason"] == entry["end_reason"] == f"interrupted by signal {name}"
     assert 3 <= entry["steps"] < 400
-    assert stderr_line(out) == f"reconvla-ur5 run: interrupted by signal {name}; the arm is stopped"
+    kept = "the arm is stopped" if panel else f"the arm is stopped; summary: {out / 'summary.json'}"
+    assert stderr_line(out) == f"reconvla-ur5 run: interrupted by signal {name}; {kept}"
+    # The loop's ending ran: stopScript stopped the program (a client that only goes away leaves it playing).
     receive = rtde_receive.RTDEReceiveInterface(server.host)
     try:
         assert receive.getRuntimeState() == ur.RUNTIME_STATE_STOPPED

@@ -36,3 +36,21 @@ def make_cell(root, smd_threshold=50.0, cqr_width=LATENT + 7):
         text = text.replace(old, new)
     (root / "sim.toml").write_text(text)
     return root
+
+
+def ur5_camera(name: str, source: str | None = None, loop: bool = True) -> str:
+    """A ``[cameras.NAME]`` section: 64² at 30 fps from ``source`` (default ``NAME.avi``)."""
+    return (f'[cameras.{name}]\nsource = "{source or f"{name}.avi"}"\nwidth = 64\nheight = 64\nfps = 30\n'
+            f'loop = {str(loop).lower()}\n')
+
+
+def ur5_config(*, host: str = "127.0.0.1", servo: str = "", policy: str = 'kind = "compact"\ncheckpoint = "ckpt"\n',
+               loop: str = "max_frame_age_s = 2.0\n", extra: str = "", cameras: str | None = None) -> str:
+    """A ur5 cell's configuration for :func:`make_cell`'s parts beside it (``ckpt``, ``cqr``,
+    ``smd``): a CB-series controller at 125 Hz, CQR selection of 3, cameras from video files
+    (``scene.avi`` and ``wrist.avi``, looping, unless ``cameras`` gives the sections). The other
+    arguments are TOML lines added to their sections; ``extra`` whole sections."""
+    cameras = ur5_camera("scene") + ur5_camera("wrist") if cameras is None else cameras
+    return (f'[robot]\nkind = "ur5"\nhost = "{host}"\n[servo]\nrate_hz = 125.0\n{servo}{extra}'
+            f'[policy]\n{policy}[reliability]\nmode = "cqr"\nk = 3\ncqr = "cqr"\nsmd = "smd"\n'
+            f'[loop]\n{loop}{cameras}')
