@@ -65,10 +65,11 @@ def main(argv=None) -> int:
     print("| fault (test) | injected | survived |\n|---|---:|---:|")
     for name, (injected, survived) in sorted(counts.items()):
         print(f"| {name} | {injected} | {survived} |")
-    print("\n| measured (largest over the runs) | stop s | exit s |\n|---|---:|---:|")
+    print("\n| measured (largest over the runs) | commanded stop s | stop s | exit s |\n|---|---:|---:|---:|")
     for fault, values in sorted(measured.items()):
         stop = max((v for k, v in values.items() if k.startswith("stop")), default=None)
-        print(f"| {fault} | {'' if stop is None else f'{stop:.2f}'} | "
+        command = values.get("command_stop_s")
+        print(f"| {fault} | {'' if command is None else f'{command:.3f}'} | {'' if stop is None else f'{stop:.2f}'} | "
               f"{'' if 'exit_s' not in values else format(values['exit_s'], '.1f')} |")
     for name, messages in sorted(failures.items()):
         print(f"\nnot survived: {name}: " + " | ".join(messages))

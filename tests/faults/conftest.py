@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from support.cells import make_cell
+from support.cells import make_cell, ur5_camera, ur5_config
 from support.twin_server import free_loopback_host, start_twin_server
 from support.video import write_video
 
@@ -32,37 +32,14 @@ def pytest_generate_tests(metafunc):
                              [pytest.param(i, id=f"run{i}", marks=pytest.mark.slow) for i in range(1, n)])
 
 
-CAMERA = '[cameras.{name}]\nsource = "{name}.avi"\nwidth = 64\nheight = 64\nfps = 30\nloop = true\n'
-CONFIG = """[robot]
-kind = "ur5"
-host = "127.0.0.1"
-[servo]
-rate_hz = 125.0
-controller_watchdog_hz = 2.0
-[policy]
-kind = "compact"
-checkpoint = "ckpt"
-[reliability]
-mode = "cqr"
-k = 3
-cqr = "cqr"
-smd = "smd"
-[loop]
-max_frame_age_s = 2.0
-max_hold_steps = 5
-"""
-
-
 def write_config(cell, name: str, *, policy: str | None = None, scene_camera: str | None = None,
                  max_frame_age_s: float = 2.0, max_hold_steps: int = 5):
     """``cell / name``: the fault cell (configs/ur5.toml's shape: controller watchdog at 2 Hz,
     video-file cameras), with another ``[policy]`` body or scene camera when given."""
-    text = CONFIG.replace("max_frame_age_s = 2.0", f"max_frame_age_s = {max_frame_age_s}")
-    text = text.replace("max_hold_steps = 5", f"max_hold_steps = {max_hold_steps}")
-    if policy is not None:
-        text = text.replace('kind = "compact"\ncheckpoint = "ckpt"\n', policy)
-    text += scene_camera or CAMERA.format(name="scene")
-    text += CAMERA.format(name="wrist")
+    text = ur5_config(servo="controller_watchdog_hz = 2.0\n",
+                      loop=f"max_frame_age_s = {max_frame_age_s}\nmax_hold_steps = {max_hold_steps}\n",
+                      cameras=(scene_camera or ur5_camera("scene")) + ur5_camera("wrist"),
+                      **({} if policy is None else {"policy": policy}))
     (cell / name).write_text(text)
     return name
 
@@ -85,8 +62,8 @@ def cell(tmp_path_factory):
     write_config(root, "ur5-nan-ckpt.toml", policy='kind = "compact"\ncheckpoint = "ckpt-nan"\n')
     # A scene camera of 2 s that does not loop: then it delivers nothing, as an unplugged one.
     write_video(root / "scene-2s.avi", n_frames=60, size=(64, 64), fps=30.0)
-    write_config(root, "ur5-camera-dies.toml", max_frame_age_s=0.3, scene_camera=CAMERA.format(name="scene").replace(
-        '"scene.avi"', '"scene-2s.avi"').replace("loop = true", "loop = false"))
+    write_config(root, "ur5-camera-dies.toml", max_frame_age_s=0.3,
+                 scene_camera=ur5_camera("scene", "scene-2s.avi", loop=False))
     return root
 
 
@@ -103,7 +80,7 @@ def pipe_camera_config(cell):
     from the named pipe ``fifo``, frames stale after 0.3 s and up to 30 holds in a row."""
     return lambda fifo, name: write_config(
         cell, name, max_frame_age_s=0.3, max_hold_steps=30,
-        scene_camera=CAMERA.format(name="scene").replace('"scene.avi"', f'"{fifo}"'))
+        scene_camera=ur5_camera("scene", str(fifo)))
 
 
 @pytest.fixture(scope="session")
@@ -115,7 +92,8 @@ def server():
 
 class ArmMonitor:
     """A separate ur_rtde ``RTDEReceiveInterface`` on the controller, sampled every 2 ms in a
-    thread: ``(monotonic s, |v_tcp| m/s, max |qd| rad/s, runtime state, protective stop)``."""
+    thread: ``(monotonic s, |v_tcp| m/s, max |qd| rad/s, runtime state, protective stop,
+    max |target qd| rad/s)``."""
 
     def __init__(self, host: str):
         import rtde_receive
@@ -133,7 +111,8 @@ class ArmMonitor:
                 continue
             v, qd = r.getActualTCPSpeed(), r.getActualQd()
             self.samples.append((time.monotonic(), math.hypot(*v[:3]), max(abs(x) for x in qd),
-                                 r.getRuntimeState(), r.isProtectiveStopped()))
+                                 r.getRuntimeState(), r.isProtectiveStopped(),
+                                 max(abs(x) for x in r.getTargetQd())))
 
     @staticmethod
     def moving(sample) -> bool:
@@ -150,6 +129,16 @@ class ArmMonitor:
         assert window and not self.moving(window[-1]), f"the arm still moves at the end of the window: {window[-1:]}"
         last = [s[0] for s in window if self.moving(s)]
         return (last[-1] - t0) if last else 0.0
+
+    def commanded_stop_after(self, t0: float, t1: float | None = None) -> float:
+        """Seconds from ``t0`` to the controller's commanded stop: its target joint speeds
+        below the at-rest bound from then on, to ``t1`` (0: already so at ``t0``). The arm
+        itself comes to rest a deceleration later (:meth:`stopped_after`)."""
+        t1 = time.monotonic() if t1 is None else t1
+        window = [s for s in self.samples if t0 <= s[0] <= t1]
+        assert window and window[-1][5] < AT_REST_RAD_S, f"still commanded to move at the end: {window[-1:]}"
+        moving = [s[0] for s in window if s[5] >= AT_REST_RAD_S]
+        return (moving[-1] - t0) if moving else 0.0
 
     def at_rest(self) -> bool:
         r = self.receive

@@ -36,6 +36,9 @@ from reconvla_ur5.robot.arm import CONTROLLER_LOST
 # the loop stops the arm itself (servoStop at 10 m/s²) after it notices the fault;
 # a dead or frozen loop leaves it to the controller's watchdog (2 Hz in the cell: 0.5 s) and its stop.
 STOP_BY_LOOP_S = 0.5
+# One control period (the cell's [loop] decision_dt_s): the controller is commanded to stop
+# (target joint speeds at rest) within it when the loop or the controller itself sees the fault.
+CONTROL_PERIOD_S = 0.1
 STOP_BY_WATCHDOG_S = 1.5
 # A link that goes silent: ≈1 s to notice (ur_rtde_backend.STALE_AFTER_S), then ur_rtde's
 # RTDEControlInterface.disconnect tries to reconnect for ≈4.5 s; measured 8–9 s in all.
@@ -142,8 +145,9 @@ def test_protective_stop(cell, tmp_path, monitor, fault_run):
         stops = [s[0] for s in arm.samples if s[4]]
         assert stops, "the monitor never saw the protective stop"
         stop_s = arm.stopped_after(stops[0])
-        measured("protective stop", stop_s=stop_s)
-        assert stop_s <= STOP_BY_LOOP_S
+        command_stop_s = arm.commanded_stop_after(stops[0])
+        measured("protective stop", stop_s=stop_s, command_stop_s=command_stop_s)
+        assert stop_s <= STOP_BY_LOOP_S and command_stop_s <= CONTROL_PERIOD_S
     # Seen at a read ("protective_stop") or by the servoL it refused ("robot_fault: servoL() returned False ...").
     episode, entry = recorded(out)
     assert episode["end_reason"] == entry["end_reason"] and entry["protective_stop"] and entry["steps"] < MAX_STEPS
@@ -165,8 +169,9 @@ def test_power_off(cell, server, tmp_path, monitor, fault_run):
             dash.powerOff()  # the operator's dashboard, from outside the loop
             t0 = time.monotonic()
             assert exit_code(proc) == FAULT_EXIT
-            measured("power off", exit_s=time.monotonic() - t0, stop_s=arm.stopped_after(t0))
-            assert arm.stopped_after(t0) <= STOP_BY_LOOP_S and arm.program_stopped()
+            stop_s, command_stop_s = arm.stopped_after(t0), arm.commanded_stop_after(t0)
+            measured("power off", exit_s=time.monotonic() - t0, stop_s=stop_s, command_stop_s=command_stop_s)
+            assert stop_s <= STOP_BY_LOOP_S and command_stop_s <= CONTROL_PERIOD_S and arm.program_stopped()
     finally:
         dash.powerOn()
         dash.brakeRelease()
@@ -190,8 +195,9 @@ def test_emergency_stop(cell, tmp_path, monitor, fault_run):
         assert exit_code(proc) == FAULT_EXIT
         exit_s = time.monotonic() - t0
         stop_s = arm.stopped_after(t0)
-        measured("emergency stop", exit_s=exit_s, stop_s=stop_s)
-        assert stop_s <= STOP_BY_LOOP_S and arm.program_stopped() and arm.receive.isEmergencyStopped()
+        command_stop_s = arm.commanded_stop_after(t0)
+        measured("emergency stop", exit_s=exit_s, stop_s=stop_s, command_stop_s=command_stop_s)
+        assert stop_s <= STOP_BY_LOOP_S and command_stop_s <= CONTROL_PERIOD_S and arm.program_stopped() and arm.receive.isEmergencyStopped()
         dash = dashboard_client.DashboardClient(srv.host)
         dash.connect()
         try:  # as PolyScope shows it, and logged with its cause
@@ -224,7 +230,7 @@ def test_network_fault(cell, server, tmp_path, monitor, how, fault_run):
         exit_s = time.monotonic() - t0
         time.sleep(max(0.0, STOP_BY_WATCHDOG_S - exit_s))
         stop_s = arm.stopped_after(t0)
-        measured(f"network {how}", exit_s=exit_s, stop_s=stop_s)
+        measured(f"network {how}", exit_s=exit_s, stop_s=stop_s, command_stop_s=arm.commanded_stop_after(t0))
         assert code == FAULT_EXIT and stop_s <= STOP_BY_WATCHDOG_S and arm.program_stopped()
     entry = assert_recorded(out, "robot_fault: ")
     assert CONTROLLER_LOST in entry["end_reason"]
@@ -353,9 +359,12 @@ def test_loop_signalled(cell, server, tmp_path, monitor, sig, fault_run):
             # KILL: the program goes on until the controller's watchdog stops it (servoL creeps on to its last target).
             time.sleep(STOP_BY_WATCHDOG_S if signum == signal.SIGKILL else 0.2)
             stop_s = arm.stopped_after(t0)
-        measured(f"loop {sig}", exit_s=exit_s, stop_s=stop_s)
-        bound = STOP_BY_WATCHDOG_S if signum in (signal.SIGKILL, signal.SIGSTOP) else STOP_BY_LOOP_S
-        assert stop_s <= bound and arm.program_stopped()
+        command_stop_s = arm.commanded_stop_after(t0)
+        measured(f"loop {sig}", exit_s=exit_s, stop_s=stop_s, command_stop_s=command_stop_s)
+        if signum in (signal.SIGKILL, signal.SIGSTOP):  # a dead or frozen loop: the controller's watchdog
+            assert stop_s <= STOP_BY_WATCHDOG_S and arm.program_stopped()
+        else:  # the loop's own ending
+            assert stop_s <= STOP_BY_LOOP_S and command_stop_s <= CONTROL_PERIOD_S and arm.program_stopped()
     if signum == signal.SIGKILL:
         # No record can be written: the steps written so far are whole lines, nothing else is claimed.
         assert code == -signal.SIGKILL
