@@ -331,6 +331,12 @@ def run_trial(job: dict, operator=None) -> tuple[dict, str]:
                                   decision_observers=(labels,) + ((score_variants,) if w.scorers else ()))
     finally:
         env.close()
+    if operator.interrupted is not None:
+        # A signal reached the loop through its channel (campaign --panel): the episode ended
+        # safely but is no result. Its marker stays, so --resume runs it again.
+        from reconvla_ur5.control.loop import Interrupted
+
+        raise Interrupted(operator.interrupted)
     halt_zone = None
     zones: dict[str, int] = {}
     with open(staged / "steps.jsonl") as fh:

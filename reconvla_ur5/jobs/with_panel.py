@@ -100,12 +100,16 @@ def serve_campaign(args, spec, run_campaign, describe) -> int:
         return channel
 
     def start_run(_settings):
+        from reconvla_ur5.control.loop import Interrupted
+
         starts.append(_settings)
         try:
             rows = run_campaign(spec, args.out, resume=args.resume or len(starts) > 1, workers=1,
                                 progress=not args.quiet, operator_factory=operator_for)
         except RunAborted as stopped:  # the store is consistent: no trial had started
             print(stopped, flush=True)
+            return
+        except Interrupted:  # a signal: _serve says so; the interrupted trial re-runs on --resume
             return
         print(describe(spec, rows), flush=True)
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from support.cells import LATENT
+from support.policy_server import free_port
 
 from reconvla_ur5 import cli
 from reconvla_ur5.calibration.smd import read_campaign
@@ -177,20 +178,30 @@ def _wait_mid_trial(out: Path, proc, timeout_s=90.0) -> dict:
     raise AssertionError("no trial reached mid-episode in time")
 
 
-def test_sigkill_mid_trial_then_resume(cell, helpers, tmp_path):
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM-panel"])
+def test_killed_or_signalled_mid_trial_then_resume(cell, helpers, tmp_path, how):
+    # SIGKILL: nothing can be written. SIGTERM to campaign --panel: the loop (on the panel's
+    # thread) ends the trial safely, but an interrupted trial is no result and is not committed.
     _, write_spec = helpers
     spec = write_spec(tmp_path / "spec.toml", cell / "sim.toml", trials=3, max_steps=25, modes=("default",))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "reconvla_ur5.cli", "campaign", "--spec", str(spec), "--out", str(out), "--quiet"]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    panel = ["--panel", "--panel-port", str(free_port()), "--panel-autostart"] if how == "SIGTERM-panel" else []
+    proc = subprocess.Popen(cmd + panel, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             env={**os.environ, "MUJOCO_GL": "egl"})
     try:
         marker = _wait_mid_trial(out, proc)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
+        os.kill(proc.pid, signal.SIGKILL if how == "SIGKILL" else signal.SIGTERM)
+        code = proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
+    if how == "SIGTERM-panel":
+        err = proc.stderr.read().decode()
+        assert code == 128 + signal.SIGTERM and "Traceback" not in err, err
+        assert err.strip().splitlines()[-1] == "reconvla-ur5 campaign: interrupted by signal SIGTERM; the arm is stopped"
+    else:
+        assert code == -signal.SIGKILL
     committed = {(r["cell"], r["trial"]) for r in _rows(out)}
     assert (marker["cell"], marker["index"]) not in committed
     assert list((out / "staging").glob(f"{marker['name']}.*"))  # the partial episode is there ...
