@@ -202,6 +202,18 @@ def time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3,
     return torch.cat([torch.sin(angle), torch.cos(angle)], dim=-1)
 
 
+def _normal_parameter(*shape: int, std: float = 0.02, zero_row: int | None = None) -> nn.Parameter:
+    """N(0, std²) initial values (``zero_row`` set to 0), drawn as torch's own initialisers
+    draw them. A shape-only build (the meta device: from_checkpoint's size check) skips the
+    arithmetic, which on meta tensors imports torch._dynamo: ~2 s of every run's start-up."""
+    x = torch.randn(*shape)
+    if not x.is_meta:
+        x = x * std
+        if zero_row is not None:
+            x[zero_row] = 0.0
+    return nn.Parameter(x)
+
+
 class ImageEncoder(nn.Module):
     """A small CNN shared by the cameras: ``(B, 3, S, S)`` uint8 → ``(B, tokens, width)``."""
 
@@ -215,7 +227,7 @@ class ImageEncoder(nn.Module):
             c_in = c_out
         self.conv = nn.Sequential(*layers)
         self.proj = nn.Linear(c_in, config.width)
-        self.pos = nn.Parameter(torch.randn(config.tokens_per_camera, config.width) * 0.02)
+        self.pos = _normal_parameter(config.tokens_per_camera, config.width)
 
     def forward(self, images_u8: torch.Tensor) -> torch.Tensor:
         x = images_u8.float() * (2.0 / 255.0) - 1.0
@@ -308,15 +320,16 @@ class CompactFlowModel(nn.Module):
         self.config = config
         w = config.width
         self.image_encoder = ImageEncoder(config)
-        self.camera_embedding = nn.Parameter(torch.randn(len(config.cameras), w) * 0.02)
-        self.word_embedding = nn.Embedding(config.vocab_buckets, w, padding_idx=0)
-        self.word_pos = nn.Parameter(torch.randn(config.max_words, w) * 0.02)
+        self.camera_embedding = _normal_parameter(len(config.cameras), w)
+        self.word_embedding = nn.Embedding(config.vocab_buckets, w, padding_idx=0,  # its own init, without meta arithmetic
+                                           _weight=_normal_parameter(config.vocab_buckets, w, std=1.0, zero_row=0))
+        self.word_pos = _normal_parameter(config.max_words, w)
         self.state_proj = nn.Sequential(nn.Linear(config.state_dim, w), nn.GELU(), nn.Linear(w, w))
         self.prefix_norm = nn.LayerNorm(w)
         self.action_in_proj = nn.Linear(config.action_dim, w)
         self.action_time_mlp_in = nn.Linear(2 * w, w)
         self.action_time_mlp_out = nn.Linear(w, w)
-        self.action_pos = nn.Parameter(torch.randn(config.chunk_size, w) * 0.02)
+        self.action_pos = _normal_parameter(config.chunk_size, w)
         self.layers = nn.ModuleList(ExpertLayer(config) for _ in range(config.expert_layers))
         self.final_norm = nn.LayerNorm(w)
         self.action_out_proj = nn.Linear(w, config.action_dim)

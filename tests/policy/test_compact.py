@@ -213,3 +213,36 @@ def test_sampling_runs_on_its_own_thread_count_and_restores_the_callers(policy):
     finally:
         hook.remove()
         torch.set_num_threads(before)
+
+
+def test_loading_a_checkpoint_does_no_meta_arithmetic():
+    """The size check builds the model on the meta device; arithmetic on meta tensors would
+    import torch._dynamo (~2 s of every run's start-up). A fresh interpreter, as a run has."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys; from reconvla_ur5.policy.compact import CompactFlowPolicy; "
+            "CompactFlowPolicy.from_checkpoint('checkpoints/sim'); print('torch._dynamo' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2], capture_output=True,
+                         text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "False", out.stderr
+
+
+def test_initial_embeddings_are_drawn_as_torch_draws_them():
+    # N(0, 0.02²) position and camera embeddings; the word embedding as nn.Embedding's own
+    # initialiser (N(0, 1), its padding row zero), with the same values for the same seed.
+    config = CompactFlowConfig(vocab_buckets=4096, max_words=512, width=64)
+    torch.manual_seed(3)
+    model = CompactFlowPolicy(config).model
+    words = model.word_embedding.weight.detach()
+    assert torch.equal(words[0], torch.zeros(64)) and model.word_embedding.padding_idx == 0
+    assert words[1:].std().item() == pytest.approx(1.0, rel=0.02) and abs(words[1:].mean().item()) < 0.01
+    for p in (model.word_pos, model.image_encoder.pos):
+        assert p.std().item() == pytest.approx(0.02, rel=0.05)
+    torch.manual_seed(0)
+    reference = torch.nn.Embedding(50, 8, padding_idx=0).weight
+    from reconvla_ur5.policy.compact import _normal_parameter
+
+    torch.manual_seed(0)
+    assert torch.equal(reference, _normal_parameter(50, 8, std=1.0, zero_row=0))
