@@ -203,12 +203,13 @@ def time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3,
 
 
 def _normal_parameter(*shape: int, std: float = 0.02, zero_row: int | None = None) -> nn.Parameter:
-    """N(0, std²) initial values (``zero_row`` set to 0), drawn as torch's own initialisers
-    draw them. A shape-only build (the meta device: from_checkpoint's size check) skips the
-    arithmetic, which on meta tensors imports torch._dynamo: ~2 s of every run's start-up."""
-    x = torch.randn(*shape)
+    """N(0, std²) initial values (``zero_row`` set to 0): value for value what ``torch.randn``
+    times ``std`` and torch's own initialisers draw. A shape-only build (the meta device:
+    from_checkpoint's size check) draws nothing: random and arithmetic functions on meta tensors
+    run as Python decompositions that import sympy and torch._dynamo, ~2.5 s of every run's start-up."""
+    x = torch.empty(*shape)
     if not x.is_meta:
-        x = x * std
+        x.normal_(0.0, std)
         if zero_row is not None:
             x[zero_row] = 0.0
     return nn.Parameter(x)

@@ -216,17 +216,18 @@ def test_sampling_runs_on_its_own_thread_count_and_restores_the_callers(policy):
 
 
 def test_loading_a_checkpoint_does_no_meta_arithmetic():
-    """The size check builds the model on the meta device; arithmetic on meta tensors would
-    import torch._dynamo (~2 s of every run's start-up). A fresh interpreter, as a run has."""
+    """The size check builds the model on the meta device; random or arithmetic functions on
+    meta tensors would import sympy and torch._dynamo (~2.5 s of every run's start-up). A fresh
+    interpreter, as a run has."""
     import subprocess
     import sys
     from pathlib import Path
 
     code = ("import sys; from reconvla_ur5.policy.compact import CompactFlowPolicy; "
-            "CompactFlowPolicy.from_checkpoint('checkpoints/sim'); print('torch._dynamo' in sys.modules)")
+            "CompactFlowPolicy.from_checkpoint('checkpoints/sim'); print({'torch._dynamo', 'sympy'} & set(sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2], capture_output=True,
                          text=True, timeout=120, check=True)
-    assert out.stdout.strip() == "False", out.stderr
+    assert out.stdout.strip() == "set()", out.stderr
 
 
 def test_initial_embeddings_are_drawn_as_torch_draws_them():
