@@ -357,11 +357,13 @@ def clustered_mean_interval(values, clusters, confidence: float = 0.95, *,
 
 def episode_metrics(scores, success) -> dict[str, float]:
     """All separability metrics at once: ``spearman``, ``a12``, ``cliff_delta``,
-    ``cohens_d``, ``auroc`` (``cohens_d`` is NaN when its pooled SD is 0)."""
-    out = {"spearman": spearman(scores, success), "a12": a12(scores, success),
-           "cliff_delta": cliff_delta(scores, success), "auroc": auroc(scores, success)}
-    try:
-        out["cohens_d"] = cohens_d(scores, success)
-    except ValueError:
-        out["cohens_d"] = float("nan")
+    ``cohens_d``, ``auroc`` (``spearman`` is NaN when the scores are constant, ``cohens_d``
+    when its pooled SD is 0: undefined there, while the rank metrics are not)."""
+    out = {"a12": a12(scores, success), "cliff_delta": cliff_delta(scores, success),
+           "auroc": auroc(scores, success)}
+    for name, metric in (("spearman", spearman), ("cohens_d", cohens_d)):
+        try:
+            out[name] = metric(scores, success)
+        except ValueError:
+            out[name] = float("nan")
     return out

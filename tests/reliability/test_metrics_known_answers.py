@@ -72,6 +72,13 @@ def test_episode_metrics_reports_cohens_d_and_nan_when_undefined():
     out = metrics.episode_metrics([1.0, 1.0, 2.0, 2.0], [1, 1, 0, 0])
     assert isinstance(out["cohens_d"], float) and np.isnan(out["cohens_d"])
     assert out["auroc"] == 1.0 and out["a12"] == 0.0
+    # Constant scores: ρ (and d) undefined, NaN; every pair a tie: A12 = AUC = ½, Cliff's d 0.
+    out = metrics.episode_metrics([2.0, 2.0, 2.0], [1, 0, 1])
+    assert np.isnan(out["spearman"]) and np.isnan(out["cohens_d"])
+    assert (out["a12"], out["auroc"], out["cliff_delta"]) == (0.5, 0.5, 0.0)
+    # Inputs it cannot use are still refused, not turned into NaN.
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        metrics.episode_metrics([1.0, float("nan")], [1, 0])
 
 
 # --- auroc_difference_interval at its defaults ----------------------------------------------------
