@@ -265,7 +265,7 @@ def test_workspace_edge_smd_halts_before_the_protective_stop_and_without_it_the_
 
 def test_no_motion_command_after_a_halt_while_the_operator_is_asked(tmp_path, policy, cqr, smd):
     cfg = config(reliability={"mode": "cqr", "k": 3}, safety={"mode": "observe"},
-                 loop={"on_halt": "wait", "halt_timeout_s": 0.3})
+                 loop={"on_halt": "wait", "halt_timeout_s": 0.5}, servo={"controller_watchdog_hz": 2.0})
     ep = Episode(cfg, Drift(policy, push_m=(0.04, 0.0, 0.0)), cqr, smd, task="wipes_near_red_cup_edge")
     try:
         result = ep.run(tmp_path, max_steps=60)
@@ -280,6 +280,7 @@ def test_no_motion_command_after_a_halt_while_the_operator_is_asked(tmp_path, po
     calls = ep.log.calls
     stop = calls.index("servoStop")
     assert "servoL" in calls[:stop] and not set(calls[stop:]) & set(MOTION_CALLS)
+    assert calls[stop:].count("kickWatchdog") >= 3  # the controller's watchdog fed while the operator is asked
     assert calls[-1] == "stopScript"
 
 
@@ -361,7 +362,8 @@ class OperatorAt:
 
 @pytest.mark.parametrize("request_", [Request.HALT, Request.PAUSE])
 def test_an_operator_halt_or_pause_stops_motion_until_resumed(tmp_path, policy, cqr, smd, request_):
-    cfg = config(reliability={"mode": "cqr", "k": 2}, loop={"decision_timeout_s": 1.0, "halt_timeout_s": 20.0})
+    cfg = config(reliability={"mode": "cqr", "k": 2}, loop={"decision_timeout_s": 1.0, "halt_timeout_s": 20.0},
+                 servo={"controller_watchdog_hz": 2.0})
     ep = Episode(cfg, Drift(policy, push_m=(0.0, 0.0, 0.0), scale=0.01), cqr, smd)
     op = OperatorAt(ep, request_, at_steps=(1, 4), answers=[ep.loop.operator.resume, ep.loop.operator.abort],
                     hold_s=1.3)
@@ -381,9 +383,23 @@ def test_an_operator_halt_or_pause_stops_motion_until_resumed(tmp_path, policy, 
     # a pause is the operator's own: its resume needs no confirmation; a halt's does
     assert [(reason, confirm) for reason, confirm, _ in op.seen] == [(f"operator {request_}", request_ == Request.HALT)] * 2
     for _, _, calls in op.seen:
-        assert not set(calls) & set(MOTION_CALLS)
+        # no motion while waiting, and the controller's watchdog (2 Hz) kept fed every 0.1 s
+        assert not set(calls) & set(MOTION_CALLS) and calls.count("kickWatchdog") >= 8, calls
     assert "servoL" in ep.log.calls[ep.log.calls.index("servoStop"):]  # motion came back after the resume
     assert ep.log.calls[-2:] == ["servoStop", "stopScript"]
+
+
+def test_an_unanswered_operator_halt_ends_at_the_halt_timeout(tmp_path, policy, cqr, smd):
+    cfg = config(reliability={"mode": "cqr", "k": 2}, loop={"halt_timeout_s": 0.4})
+    ep = Episode(cfg, Drift(policy, push_m=(0.0, 0.0, 0.0), scale=0.01), cqr, smd)
+    OperatorAt(ep, Request.HALT, at_steps=(1,), answers=[], hold_s=0.0)
+    t0 = time.monotonic()
+    try:
+        result = ep.run(tmp_path, max_steps=12)
+    finally:
+        ep.close()
+    assert result.end_reason == "operator halt, then timeout" and result.steps == 3
+    assert time.monotonic() - t0 < 60.0  # it did not wait for ever
 
 
 def test_an_operator_abort_ends_the_episode_at_the_next_step(tmp_path, policy, cqr, smd):
@@ -530,6 +546,25 @@ def test_the_watchdog_stops_the_arm_when_a_decision_stalls(tmp_path, policy, cqr
     calls = ep.log.calls
     first_stop = calls.index("servoStop")
     assert "servoL" not in calls[first_stop:]
+
+
+def test_a_failed_watchdog_halt_is_recorded(tmp_path, policy, cqr, smd):
+    cfg = config(reliability={"mode": "random", "k": 2}, loop={"decision_timeout_s": 1.0})
+    ep = Episode(cfg, Slow(policy, delay_s=2.0, after=2), cqr, smd)
+    halt = ep.loop.arm.halt
+
+    def halt_fails_off_the_loop_thread():
+        if threading.current_thread().name == "loop-watchdog":
+            raise RuntimeError("servoStop() refused")
+        halt()
+
+    ep.loop.arm.halt = halt_fails_off_the_loop_thread
+    try:
+        result = ep.run(tmp_path, max_steps=10)
+    finally:
+        ep.close()
+    assert result.end_reason.startswith("watchdog: no decision for")
+    assert result.end_reason.endswith("; watchdog halt failed: servoStop() refused")
 
 
 def test_several_actions_of_a_chunk_per_decision(tmp_path, policy, cqr, smd):
