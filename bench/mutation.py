@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 EQUIVALENT = ROOT / "bench" / "mutation_equivalent.toml"
 # The loop's gate and halt path and the report's statistics: the functions that decide when the
 # arm stops and what a campaign concludes (the rest of those modules is plumbing and formatting).
-LOOP_GATE = ("gate", "_halt_and_ask", "_on_watchdog", "_operator_stop", "_wait_for_operator")
+LOOP_GATE = ("gate", "_halt_and_ask", "_on_watchdog", "_operator_stop", "_wait_for_operator", "_raise_if_interrupted")
 REPORT_STATS = ("_rate", "pairs", "paired_test", "_versus_default", "success_table", "score_vectors",
                 "metrics_table", "_episode_max", "_judged", "threshold_analysis", "shift_table", "coverage_table",
                 "edge_table")

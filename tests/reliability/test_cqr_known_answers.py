@@ -161,7 +161,7 @@ def test_dis_and_cos_targets_against_hand_values_and_scipy():
     assert cos[2] == 1.0  # zero vector: c = 0 instead of NaN
 
 
-@pytest.mark.parametrize("dims, cols", [(3, [0, 1, 2]), (np.int64(2), [0, 1]), ([6, 0], [6, 0])])
+@pytest.mark.parametrize("dims, cols", [(1, [0]), (3, [0, 1, 2]), (np.int64(2), [0, 1]), (7, list(range(7))), ([6, 0], [6, 0])])
 def test_dims_as_count_or_indices_in_the_given_order(dims, cols):
     np.testing.assert_allclose(variant_target("piw", A_HAT, A_GT, dims=dims),
                                A_GT[:, cols] - A_HAT[:, cols])

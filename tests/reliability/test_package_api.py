@@ -51,3 +51,16 @@ def test_a_submodule_loads_on_first_attribute_access():
             "assert a is b is sys.modules['reconvla_ur5.reliability.smd'].youden_threshold, (a, b); print(m.__name__)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert out.returncode == 0 and out.stdout.strip() == "reconvla_ur5.reliability.metrics", out.stderr
+
+
+def test_the_lazy_paths_in_this_process(monkeypatch):
+    """The same two paths without a fresh interpreter: the attribute the import system set
+    and the cached export are removed first, so ``__getattr__`` must supply them again."""
+    import sys
+
+    monkeypatch.delattr(reliability, "metrics", raising=False)
+    assert reliability.metrics is sys.modules["reconvla_ur5.reliability.metrics"]
+    monkeypatch.delitem(vars(reliability), "youden_threshold", raising=False)
+    first = reliability.youden_threshold
+    assert first is sys.modules["reconvla_ur5.reliability.smd"].youden_threshold
+    assert vars(reliability)["youden_threshold"] is first  # cached: no second lookup
