@@ -229,6 +229,28 @@ def test_short_episode_in_each_mode(tmp_path, policy, cqr, smd, mode):
     assert ep.log.calls[-2:] == ["servoStop", "stopScript"]
 
 
+def test_the_gate_without_statistics_and_at_its_threshold(tmp_path, policy, cqr, smd):
+    import math
+
+    # Without SMD statistics (and so without the gate) the distance is NaN, never unsafe.
+    ep = Episode(config(reliability={"mode": "cqr", "k": 2, "smd_gate": False}), policy, cqr, None)
+    try:
+        state = ep.loop.arm.read()
+        s8 = state_from_tcp_pose(state.tcp_pose_base, state.grip)
+        g = ep.loop.gate(s8)
+        assert math.isnan(g.distance) and g.threshold is None and g.unsafe is False and g.smd_s == 0.0
+        # With statistics: unsafe strictly above the threshold, not at it.
+        d = smd.distance(s8)
+        for threshold, unsafe in ((d, False), (float(np.nextafter(d, -np.inf)), True)):
+            ep.loop.reliability = dataclasses.replace(ep.loop.reliability, smd=smd, smd_threshold=threshold,
+                                                      gate_enabled=True)
+            g = ep.loop.gate(s8)
+            assert (g.distance, g.threshold, g.unsafe) == (d, threshold, unsafe)
+            assert 0 < g.smd_s < 60  # the duration of this call, not a clock reading
+    finally:
+        ep.close()
+
+
 def test_workspace_edge_smd_halts_before_the_protective_stop_and_without_it_the_arm_stops_hard(
         tmp_path, policy, cqr, smd):
     # observe mode: the safety layer records zones but lets the arm run to its limits,
