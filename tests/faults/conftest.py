@@ -4,7 +4,9 @@
 ``slow``, 10 runs in all by default with ``-m slow``); ``bench/faults.py`` counts them.
 """
 
+import json
 import math
+import subprocess
 import threading
 import time
 
@@ -12,13 +14,16 @@ import numpy as np
 import pytest
 import torch
 from support.cells import make_cell, ur5_camera, ur5_config
-from support.twin_server import free_loopback_host, start_twin_server
+from support.twin_server import client_command, free_loopback_host, start_twin_server
 from support.video import write_video
 
 from reconvla_ur5.robot import interface as ur
 from reconvla_ur5.robot.arm import AT_REST_M_S, AT_REST_RAD_S
+from reconvla_ur5.twin.constants import HOME_Q_RAD
 
 SLOW_RUNS = 10
+HOME_TOLERANCE_RAD = 0.2
+SHARED_UNLOCK_DELAY_S = 0.5
 
 
 def pytest_addoption(parser):
@@ -84,10 +89,31 @@ def pipe_camera_config(cell):
 
 
 @pytest.fixture(scope="session")
-def server():
+def shared_server():
     """One twin-server for the faults that leave it running (each run reuploads its script)."""
-    with start_twin_server(free_loopback_host(), series="cb", extra_args=("--gripper",)) as srv:
+    with start_twin_server(free_loopback_host(), series="cb", unlock_delay_s=SHARED_UNLOCK_DELAY_S,
+                           extra_args=("--gripper",)) as srv:
         yield srv
+
+
+@pytest.fixture
+def server(shared_server):
+    """The shared twin-server with its arm near home: the random policy's episodes drift it,
+    and run after run they would carry it out of reach (a protective stop, the next run refused)."""
+    import rtde_receive
+
+    receive = rtde_receive.RTDEReceiveInterface(shared_server.host)
+    try:
+        away = max(abs(a - b) for a, b in zip(receive.getActualQ(), HOME_Q_RAD, strict=True))
+        stopped = receive.isProtectiveStopped()
+    finally:
+        receive.disconnect()
+    if away > HOME_TOLERANCE_RAD or stopped:
+        done = subprocess.run(client_command("home", shared_server.host, "--unlock-delay-s",
+                                             str(SHARED_UNLOCK_DELAY_S + 0.2)),
+                              capture_output=True, text=True, timeout=60, check=False)
+        assert done.returncode == 0 and json.loads(done.stdout)["home_ok"], done.stdout + done.stderr
+    return shared_server
 
 
 class ArmMonitor:

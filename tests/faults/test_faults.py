@@ -288,7 +288,6 @@ def test_camera_stalls(cell, server, tmp_path, monitor, pipe_camera_config, faul
     assert events[stale[-1] + 1:] and all(e is None for e in events[stale[-1] + 1:]), events  # it acted again
     targets = np.array([steps[i]["command"]["target_pose"] for i in stale])
     assert np.abs(targets - targets[0]).max() < 1e-9, targets  # held the last target meanwhile
-    measured("camera stalls", hold_steps=len(stale))
     assert_recorded(out, "max_steps", fault_line=False)
 
 

@@ -114,6 +114,19 @@ def connect(host: str, args) -> dict:
 
 
 @scenario
+def home(host: str, args) -> dict:
+    """Back to the twin's home, a protective stop a previous client left cleared first:
+    moveJ, then stopScript (tests that share one twin-server start each run there)."""
+    control, receive = _connect(host, args.unlock_delay_s)
+    out = {"home_ok": control.moveJ(START_Q, 1.0, 1.4)}
+    out["q_err_rad"] = max(abs(a - b) for a, b in zip(receive.getActualQ(), START_Q, strict=True))
+    control.stopScript()
+    control.disconnect()
+    receive.disconnect()
+    return out
+
+
+@scenario
 def moves(host: str, args) -> dict:
     """moveJ home then to a joint target, then moveL 5 cm down and 5 cm sideways: errors on
     arrival; FK / IK; setTcp moves the reported TCP."""
