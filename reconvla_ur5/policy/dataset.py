@@ -218,13 +218,15 @@ def concat_demos(parts: list[DemoFrames]) -> DemoFrames:
 
 def recorded_seeds(root: str | Path) -> dict[str, list[int]]:
     """Scene seeds per task of a ``record-demos`` set (its ``summary.json``; every attempt,
-    recorded or not, since a failed attempt's scene was seen too). ``{}`` without a summary."""
+    recorded or not, since a failed attempt's scene was seen too). ``{}`` without a summary;
+    a set recorded on an arm has no twin scenes, so none of its episodes has a seed."""
     path = Path(root) / "summary.json"
     if not path.is_file():
         return {}
     seeds: dict[str, list[int]] = {}
     for ep in json.loads(path.read_text()).get("episodes", []):
-        seeds.setdefault(ep["task"], []).append(int(ep["seed"]))
+        if "seed" in ep:
+            seeds.setdefault(ep["task"], []).append(int(ep["seed"]))
     return {t: sorted(set(v)) for t, v in seeds.items()}
 
 

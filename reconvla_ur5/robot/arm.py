@@ -295,7 +295,11 @@ class Arm:
         self._last_target = sent
         return sent, np.asarray(periods)
 
-    def _command_grip(self, grip: float) -> int | None:
+    def command_grip(self, grip: float) -> int | None:
+        """Move the gripper to ``grip`` in [0, 1] (0 open) unless within the deadband of the
+        last command; returns the position count sent, or ``None``."""
+        if not (math.isfinite(grip) and 0.0 <= grip <= 1.0):
+            raise UnsafeCommand(f"grip: expected a finite command in [0, 1], got {grip!r}")
         count = int(round(GRIP_COUNTS * grip))
         if self._last_grip is not None and abs(count - self._last_grip) <= self.servo.grip_deadband * GRIP_COUNTS:
             return None
@@ -324,7 +328,7 @@ class Arm:
             held = self.hold(state, ticks)
             return Sent(verdict, held.target_pose, None, held.ticks, held.tick_periods_s, safety_s)
         check_sendable(verdict.target_pose, grip, envelope=self.safety.config.envelope)
-        grip_count = self._command_grip(grip)
+        grip_count = self.command_grip(grip)
         start = self._last_target if self._last_target is not None else state.tcp_pose_base
         sent, periods = self._stream(np.asarray(start, float), verdict.target_pose, ticks)
         return Sent(verdict, sent, grip_count, len(periods), periods, safety_s)
