@@ -13,6 +13,8 @@ Sections (every key optional; defaults are the dataclasses below)::
                    smd_gate, smd_threshold (overrides the artifact's)
     [loop]         decision_dt_s, actions_per_decision, max_frame_age_s, decision_timeout_s,
                    max_hold_steps, on_halt = "abort" | "wait", halt_timeout_s, cameras
+    [teleop]       max_speed_m_s, max_angular_rad_s, accelerations, release_timeout_s, deadzone:
+                   an operator driving the arm (record-demos --robot ur5; teleop.config.TeleopConfig)
     [cameras.NAME] source (device index, or path: video file, device, named pipe), width, height, fps,
                    loop — real cameras only;
                    on the twin the cameras are its renderers, named by ``[loop] cameras``.
@@ -37,6 +39,7 @@ from reconvla_ur5.reliability.selection import MODES as SELECTION_MODES
 from reconvla_ur5.robot.arm import ServoConfig
 from reconvla_ur5.robot.kinematics import KinematicsConfig
 from reconvla_ur5.robot.safety import Envelope, SafetyConfig
+from reconvla_ur5.teleop.config import TeleopConfig
 
 ROBOT_KINDS = ("twin", "ur5")
 POLICY_KINDS = ("compact", "pi0", "remote")
@@ -141,6 +144,7 @@ class LoopConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     reliability: ReliabilityConfig = field(default_factory=ReliabilityConfig)
     loop: LoopTiming = field(default_factory=LoopTiming)
+    teleop: TeleopConfig = field(default_factory=TeleopConfig)
     cameras: dict[str, CameraConfig] = field(default_factory=dict)
     source: str = "<defaults>"
 
@@ -303,7 +307,7 @@ def _resolve(base_dir: Path, value: str, where: str) -> Path:
 
 _SECTIONS = {"robot": RobotConfig, "servo": ServoConfig, "kinematics": KinematicsConfig,
              "safety": SafetyConfig, "policy": PolicyConfig, "reliability": ReliabilityConfig,
-             "loop": LoopTiming}
+             "loop": LoopTiming, "teleop": TeleopConfig}
 
 
 def load_config(path: str | Path = DEFAULT_CONFIG) -> LoopConfig:
