@@ -1,8 +1,9 @@
 """π0 behind our Policy protocol: LeRobot 0.6's ``PI0Policy`` with K shared-prefix candidates.
 
 ``load_pi0(folder)`` reads a local checkpoint folder fully offline (config.json,
-model.safetensors, LeRobot's processor files and a ``tokenizer/`` folder; see
-docs/pi0-adapter.md) onto CUDA in bf16 when there is a GPU, else the CPU in float32.
+model.safetensors, LeRobot's processor files and a ``tokenizer/`` folder, or the tokenizer
+the pre-processor names, as in ``lerobot-train``'s output; see docs/pi0-adapter.md) onto
+CUDA in bf16 when there is a GPU, else the CPU in float32.
 
 ``Pi0Adapter.sample(observation, k, generator)``:
 
@@ -40,8 +41,8 @@ from reconvla_ur5.policy.protocol import Candidates, Observation
 
 PREPROCESSOR_FILE = "policy_preprocessor.json"
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
-REQUIRED_FILES = ("config.json", "model.safetensors", PREPROCESSOR_FILE, POSTPROCESSOR_FILE,
-                  f"{TOKENIZER_DIRNAME}/tokenizer_config.json", f"{TOKENIZER_DIRNAME}/tokenizer.json")
+REQUIRED_FILES = ("config.json", "model.safetensors", PREPROCESSOR_FILE, POSTPROCESSOR_FILE)
+TOKENIZER_FILES = (f"{TOKENIZER_DIRNAME}/tokenizer_config.json", f"{TOKENIZER_DIRNAME}/tokenizer.json")
 
 
 class Pi0Adapter:
@@ -238,7 +239,6 @@ def load_pi0(folder: str | Path, io_map: Pi0IOMap | None = None, device: str | N
     from draccus.utils import DraccusException
     from lerobot.configs import PreTrainedConfig
     from lerobot.policies.factory import make_pre_post_processors
-    from transformers import AutoTokenizer
 
     folder = Path(folder)
     _check_files(folder)
@@ -259,7 +259,7 @@ def load_pi0(folder: str | Path, io_map: Pi0IOMap | None = None, device: str | N
     policy = build_pi0_policy(config, read_architecture(folder), device)
     _load_weights(policy, folder / "model.safetensors")
 
-    tokenizer = AutoTokenizer.from_pretrained(folder / TOKENIZER_DIRNAME, local_files_only=True)
+    tokenizer = _load_tokenizer(folder)
     pre, post = make_pre_post_processors(
         config, pretrained_path=str(folder),
         preprocessor_overrides={"tokenizer_processor": {"tokenizer": tokenizer},
@@ -272,10 +272,11 @@ def load_pi0(folder: str | Path, io_map: Pi0IOMap | None = None, device: str | N
 def _check_files(folder: Path) -> None:
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: no such checkpoint folder")
-    for name in REQUIRED_FILES:
+    required = REQUIRED_FILES + (TOKENIZER_FILES if (folder / TOKENIZER_DIRNAME).exists() else ())
+    for name in required:
         if not (folder / name).is_file():
             raise FileNotFoundError(f"{folder / name}: missing from the π0 checkpoint folder "
-                                    f"(needs {', '.join(REQUIRED_FILES)})")
+                                    f"(needs {', '.join(required)})")
     for name in (PREPROCESSOR_FILE, POSTPROCESSOR_FILE):
         try:
             steps = json.loads((folder / name).read_text())["steps"]
@@ -286,6 +287,33 @@ def _check_files(folder: Path) -> None:
             if state_file and not (folder / state_file).is_file():
                 raise FileNotFoundError(f"{folder / state_file}: missing (named by {name}, "
                                         f"step {step.get('registry_name')})")
+
+
+def _load_tokenizer(folder: Path):
+    """The folder's ``tokenizer/``, else the tokenizer its pre-processor names, offline.
+
+    ``lerobot-train`` writes no tokenizer into its checkpoints: its pre-processor names the
+    one it trained with (``google/paligemma-3b-pt-224`` for π0), which is then read from the
+    local Hugging Face cache (or a local folder of that name), never downloaded.
+    """
+    from transformers import AutoTokenizer
+
+    if (folder / TOKENIZER_DIRNAME).exists():
+        return AutoTokenizer.from_pretrained(folder / TOKENIZER_DIRNAME, local_files_only=True)
+    path = folder / PREPROCESSOR_FILE
+    names = [step.get("config", {}).get("tokenizer_name")
+             for step in json.loads(path.read_text())["steps"]
+             if isinstance(step, dict) and step.get("registry_name") == "tokenizer_processor"]
+    if len(names) != 1 or not names[0]:
+        raise FileNotFoundError(f"{folder / TOKENIZER_DIRNAME}: missing, and {path} names no "
+                                f"tokenizer; put the tokenizer there (docs/pi0-adapter.md)")
+    try:
+        return AutoTokenizer.from_pretrained(names[0], local_files_only=True)
+    except OSError as err:
+        raise FileNotFoundError(f"{folder / TOKENIZER_DIRNAME}: missing, and the tokenizer "
+                                f"{names[0]!r} that {path.name} names is not on this machine "
+                                f"(a local folder or the Hugging Face cache); put it in "
+                                f"tokenizer/ (docs/pi0-adapter.md)") from err
 
 
 def _load_weights(policy, path: Path) -> None:

@@ -3,7 +3,6 @@
 import dataclasses
 import json
 import shutil
-import socket
 
 import numpy as np
 import pytest
@@ -29,19 +28,6 @@ def folder(bundle, tmp_path_factory):
 @pytest.fixture(scope="module")
 def loaded(folder):
     return load_pi0(folder, device="cpu")
-
-
-@pytest.fixture
-def no_network(monkeypatch):
-    """Any socket connection fails, and the hub libraries are told to stay offline."""
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    monkeypatch.setenv("TRANSFORMERS_OFFLINE", "1")
-
-    def refuse(*_args, **_kwargs):
-        raise OSError("network access during an offline load")
-
-    monkeypatch.setattr(socket.socket, "connect", refuse)
-    monkeypatch.setattr(socket, "create_connection", refuse)
 
 
 def observation(instruction="stack the green block on the blue one"):
@@ -90,6 +76,39 @@ def test_missing_file_is_named(folder, tmp_path, name):
     broken = copy_of(folder, tmp_path)
     (broken / name).unlink()
     with pytest.raises(FileNotFoundError, match=name.replace(".", r"\.")):
+        load_pi0(broken, device="cpu")
+
+
+def name_tokenizer(folder, name):
+    path = folder / "policy_preprocessor.json"
+    processor = json.loads(path.read_text())
+    (step,) = [s for s in processor["steps"] if s["registry_name"] == "tokenizer_processor"]
+    step["config"]["tokenizer_name"] = name
+    path.write_text(json.dumps(processor))
+
+
+def test_without_a_tokenizer_folder_the_named_tokenizer_is_read_offline(folder, loaded, tmp_path, no_network):
+    # lerobot-train's checkpoints: no tokenizer/, the pre-processor names the one it used.
+    moved = copy_of(folder, tmp_path)
+    elsewhere = shutil.move(moved / "tokenizer", tmp_path / "named-tokenizer")
+    name_tokenizer(moved, str(elsewhere))
+    a = loaded.sample(observation(), K, torch.Generator().manual_seed(3))
+    b = load_pi0(moved, device="cpu").sample(observation(), K, torch.Generator().manual_seed(3))
+    np.testing.assert_array_equal(b.actions, a.actions)
+
+
+@pytest.mark.parametrize("name, message", [
+    (None, r"tokenizer: missing, and .*policy_preprocessor\.json names no tokenizer"),
+    ("reconvla/no-such-tokenizer", (r"tokenizer: missing, and the tokenizer 'reconvla/no-such-tokenizer' "
+                                    r"that policy_preprocessor\.json names is not on this machine")),
+    ("/no/such/folder", r"the tokenizer '/no/such/folder' that policy_preprocessor\.json names is not"),
+])
+def test_no_tokenizer_anywhere_is_named(folder, tmp_path, no_network, name, message):
+    broken = copy_of(folder, tmp_path)
+    shutil.rmtree(broken / "tokenizer")
+    if name:
+        name_tokenizer(broken, name)
+    with pytest.raises(FileNotFoundError, match=message):
         load_pi0(broken, device="cpu")
 
 
