@@ -6,8 +6,8 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-import pytest  # noqa: E402
-import torch  # noqa: E402
+import pytest
+import torch
 
 torch.set_num_threads(1)
 
@@ -19,3 +19,13 @@ def _scheduling_stays_normal():
     tests until CI ran out of time. Fail the test that did it instead."""
     yield
     assert os.sched_getscheduler(0) == os.SCHED_OTHER, "this test left the main thread real-time (SCHED_FIFO/RR)"
+
+
+@pytest.fixture(scope="session")
+def arm_demos(tmp_path_factory):
+    """Two episodes recorded through ``record-demos --robot ur5 --teleop keyboard`` against the
+    twin-server, the first session killed mid-episode (``support.arm_demos``); shared by the
+    recorder's tests and the fine-tune test, which trains on them."""
+    from support.arm_demos import record_with_a_kill
+
+    return record_with_a_kill(tmp_path_factory.mktemp("arm_demos"))

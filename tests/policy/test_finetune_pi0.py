@@ -1,5 +1,5 @@
 """LeRobot's own trainer (``lerobot-train``, in a subprocess, CPU, offline) fine-tunes the reduced π0
-on demonstrations recorded on the twin; the loop's ``[policy] kind = "pi0"`` loads what it wrote.
+on demonstrations recorded through ``record-demos --robot ur5`` against the twin-server; the loop's ``[policy] kind = "pi0"`` loads what it wrote.
 
 The recipe for the real π0 on a GPU host is docs/finetune-pi0.md; this is its smoke test.
 """
@@ -29,27 +29,14 @@ from reconvla_ur5.policy.pi0_reduced import (
 from reconvla_ur5.policy.protocol import Observation
 
 RUNNER = Path(__file__).resolve().parents[1] / "support" / "lerobot_train_reduced.py"
-TASK = "tissue_box_farther_from_orange_cup"
 K = 4
 
 
-def record_demos(out: Path) -> Path:
-    """The demonstration set the tests train on: two expert episodes of one task, recorded on the
-    twin by the project's recorder (LeRobotDataset v3, the features of policy/dataset.py).
-    Swap the source here (e.g. ``record-demos --robot ur5`` against the twin-server); nothing
-    else in this file depends on how the set was made."""
-    from reconvla_ur5.envs.demos import record
-    from reconvla_ur5.envs.tasks import load_task
-
-    summary = record(load_config(), [load_task(TASK)], "standard", episodes=2, seed=3, out=out,
-                     log=lambda _line: None)
-    assert summary["recorded_episodes"] == 2, summary["episodes"]
-    return out
-
-
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    return record_demos(tmp_path_factory.mktemp("demos") / "demos")
+def demos(arm_demos):
+    """The set the tests train on: two episodes recorded through ``record-demos --robot ur5
+    --teleop keyboard`` against the twin-server, as on an arm (tests/conftest.py)."""
+    return arm_demos.root
 
 
 @pytest.fixture(scope="module")
