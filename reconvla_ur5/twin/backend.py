@@ -21,7 +21,8 @@ The dashboard and both RTDE interfaces start connected (their constructors conne
 
 Control: moveJ, moveL, servoL, servoJ, speedL, speedJ, stopL, stopJ, servoStop, speedStop,
 initPeriod, waitPeriod, isProgramRunning, isConnected, disconnect, reconnect,
-triggerProtectiveStop, setWatchdog, kickWatchdog, stopScript, reuploadScript, setTcp,
+triggerProtectiveStop, setWatchdog, kickWatchdog, stopScript, reuploadScript, teachMode,
+endTeachMode (motion commands return False in teach mode), setTcp,
 getTCPOffset, getForwardKinematics, getInverseKinematics(HasSolution),
 getAsyncOperationProgress, isSteady. Receive: getActual/Target TCPPose, Q, Qd, getActualTCPSpeed,
 getActualTCPForce, getTimestamp, isProtectiveStopped, isEmergencyStopped, getSafetyMode,
@@ -72,6 +73,11 @@ class TwinRTDEControl:
     def _ready(self) -> bool:
         return self._connected and self._ctl.can_move()
 
+    def _may_move(self) -> bool:
+        """Motion commands: ready, and not in teach mode (URScript's teach_mode: the robot then
+        follows no trajectory; the twin refuses them)."""
+        return self._ready() and not self._ctl.teaching
+
     def _wait_motion(self, timeout_s: float = _MOVE_TIMEOUT_S) -> bool:
         """Block until the motion ends and the arm settles; True when nothing stopped it."""
         ctl = self._ctl
@@ -91,7 +97,7 @@ class TwinRTDEControl:
         validate_range(speed, 1e-6, JOINT_VELOCITY_MAX, "moveJ speed")
         validate_range(acceleration, 1e-6, JOINT_ACCELERATION_MAX, "moveJ acceleration")
         with self._twin.lock:
-            if not self._ready():
+            if not self._may_move():
                 return False
             return self._start_move(lambda ctl, q0: JointMove(q0, q, speed, acceleration), "moveJ",
                                     self._ctl.stop_duration_joint(acceleration), asynchronous)
@@ -104,7 +110,7 @@ class TwinRTDEControl:
         validate_range(speed, 1e-6, TOOL_VELOCITY_MAX, "moveL speed")
         validate_range(acceleration, 1e-6, TOOL_ACCELERATION_MAX, "moveL acceleration")
         with self._twin.lock:
-            if not self._ready():
+            if not self._may_move():
                 return False
             ctl = self._ctl
             p1, r1 = pose_to_mat(pose)
@@ -129,7 +135,7 @@ class TwinRTDEControl:
         validate_range(lookahead_time, *ur.SERVO_LOOKAHEAD_RANGE, "servoL lookahead_time")
         validate_range(gain, *ur.SERVO_GAIN_RANGE, "servoL gain")
         with self._twin.lock:
-            if not self._ready():
+            if not self._may_move():
                 return False
             ctl = self._ctl
             servo = ctl.motion if isinstance(ctl.motion, Servo) else Servo(ctl.q_ref)
@@ -162,7 +168,7 @@ class TwinRTDEControl:
         validate_range(lookahead_time, *ur.SERVO_LOOKAHEAD_RANGE, "servoJ lookahead_time")
         validate_range(gain, *ur.SERVO_GAIN_RANGE, "servoJ gain")
         with self._twin.lock:
-            if not self._ready():
+            if not self._may_move():
                 return False
             ctl = self._ctl
             servo = ctl.motion if isinstance(ctl.motion, Servo) else Servo(ctl.q_ref)
@@ -177,7 +183,7 @@ class TwinRTDEControl:
         validate_range(acceleration, 1e-6, JOINT_ACCELERATION_MAX, "speedJ acceleration")
         validate_range(time, 0.0, 1e6, "speedJ time")
         with self._twin.lock:
-            if not self._ready():
+            if not self._may_move():
                 return False
             ctl = self._ctl
             speed = ctl.motion if isinstance(ctl.motion, JointSpeed) else JointSpeed(ctl.qd_ref)
@@ -193,7 +199,7 @@ class TwinRTDEControl:
         validate_range(acceleration, 1e-6, TOOL_ACCELERATION_MAX, "speedL acceleration")
         validate_range(time, 0.0, 1e6, "speedL time")
         with self._twin.lock:
-            if not self._ready():
+            if not self._may_move():
                 return False
             ctl = self._ctl
             speed = ctl.motion if isinstance(ctl.motion, Speed) else Speed(self._target_twist())
@@ -230,6 +236,27 @@ class TwinRTDEControl:
 
     def speedStop(self, a: float = 10.0) -> bool:
         return self.stopL(a)
+
+    # --- teach mode (freedrive) -----------------------------------------------------------
+    def teachMode(self) -> bool:
+        """Freedrive: any motion ends and the arm yields to what pushes it
+        (``Twin.apply_external_wrench``, contacts), gravity compensated and damped, until
+        ``endTeachMode``, a protective or emergency stop or the program's end. Motion commands
+        return False meanwhile; the safety checks still apply."""
+        with self._twin.lock:
+            if not self._ready():
+                return False
+            self._ctl.start_teach()
+            return True
+
+    def endTeachMode(self) -> bool:
+        """Leave freedrive: the arm holds where it is. True when not in teach mode too (URScript's
+        end_teach_mode is harmless then); False when the program does not run."""
+        with self._twin.lock:
+            if not (self._connected and self._ctl.program_running):
+                return False
+            self._ctl.end_teach()
+            return True
 
     # --- periods, status, program --------------------------------------------------------
     def initPeriod(self) -> float:
@@ -294,8 +321,7 @@ class TwinRTDEControl:
             if not (self._connected and ctl.safety_mode == ur.SAFETY_MODE_NORMAL
                     and ctl.robot_mode == ur.ROBOT_MODE_RUNNING):
                 return False
-            ctl.motion = None
-            ctl.q_ref, ctl.qd_ref = ctl.q_actual(), np.zeros(6)
+            ctl.hold_here()   # a fresh script: no motion, not in teach mode
             ctl.watchdog_period_s = 0.0
             ctl.program_running = True
             ctl.stop_reason = ""

@@ -19,6 +19,11 @@ import numpy as np
 # --- physics -------------------------------------------------------------------------
 PHYSICS_DT_S = 0.002  # one physics step; the controller runs every step (500 Hz)
 
+# Teach mode (freedrive): viscous damping of each arm joint while the arm yields to a push
+# (N·m·s/rad); gravity is compensated. A 20 N push at the TCP near home moves it at 0.15–0.25
+# m/s; let go, it coasts under 2 cm and is at rest (< 3 mm/s) within 0.3 s.
+TEACH_DAMPING_NMS_PER_RAD = (100.0, 100.0, 50.0, 8.0, 8.0, 8.0)
+
 # --- table (a box whose top face is z = 0) --------------------------------------------
 TABLE_HEIGHT_M = 0.75                      # table top above the floor
 TABLE_CENTER_XY_M = (0.40, 0.0)            # centre of the top face in the base frame

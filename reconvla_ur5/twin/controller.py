@@ -27,6 +27,14 @@ Cost. ``Controller(precise=False)``, the default, computes the same per step mor
 in C, a fast IK); ``precise=True`` is the plain per-step code it is tested against. Both run the
 force check and the gripper loop every physics step.
 
+Teach mode (freedrive; ``start_teach`` / ``end_teach``): no motion runs and the arm yields to
+what pushes it — a contact, or the push ``set_push`` applies at the TCP (``xfrc_applied`` on the
+flange). The scene compensates gravity on every robot body (``gravcomp``), so the servos only
+damp: each joint's command becomes ``−TEACH_DAMPING · q̇`` (the position servo's own damping
+cancelled). The reference follows the actual joints, and the checks below run on them; a joint
+faster than its speed limit is a protective stop too. Teach mode ends, the arm holding where it
+is, at ``end_teach``, a protective or emergency stop and when the program halts.
+
 Protective stops (safety mode 3): the reference leaves the joint limits, the TCP leaves
 the safety box (both only while moving further out, so one may move back in after an
 unlock), the filtered net contact force on one robot part exceeds the limit, an
@@ -837,6 +845,11 @@ class Controller:
 
         # Hot-path views of MjData's arrays (they never move) and plain indices.
         self._ctrl, self._qpos, self._qvel = data.ctrl, data.qpos, data.qvel
+        # Teach mode: servo command q + (kv − D)·q̇ / kp gives the force kp(ctrl − q) − kv·q̇ = −D·q̇.
+        kp = np.array([model.actuator_gainprm[i, 0] for i in self.arm_act])
+        kv = self.act_kv_over_kp * kp
+        self._teach_qd_gain = (kv - np.asarray(C.TEACH_DAMPING_NMS_PER_RAD, float)) / kp
+        self._flange = self.kin.tool0_id
         arm_slice = _as_slice(self.arm_act)
         self._arm_ctrl = arm_slice if arm_slice is not None else self.arm_act
         self._finger_q, self._finger_v = int(self.finger_qadr[0]), int(self.finger_dadr[0])
@@ -854,6 +867,8 @@ class Controller:
         self._ctrl_src: tuple = (None, None)           # the (q_ref, qd_ref) last written to ctrl
         self._qd_idle: np.ndarray | None = None        # the zero qd_ref set while no motion runs
         self.motion: Motion | None = None
+        self.teaching = False                          # teach mode (freedrive) is on
+        self.set_push(None)                            # no external wrench at the TCP
         self.robot_mode = ur.ROBOT_MODE_RUNNING
         self.safety_mode = ur.SAFETY_MODE_NORMAL
         self.program_running = True
@@ -915,6 +930,34 @@ class Controller:
         twist = jac @ self.qd_ref
         return max(float(np.linalg.norm(twist[:3])), float(np.linalg.norm(twist[3:]))) / a_mps2
 
+    def start_teach(self) -> None:
+        """Teach mode on (callers have checked ``can_move``): any motion ends, the arm yields."""
+        self.motion = None
+        self.teaching = True
+        self._ctrl_src = (None, None)   # ctrl is written by the teach step, not from the reference
+
+    def end_teach(self) -> None:
+        """Teach mode off: the arm holds where it is now (no motion back to an old reference)."""
+        if self.teaching:
+            self.hold_here()
+
+    def set_push(self, wrench) -> None:
+        """An external wrench ``[fx, fy, fz, tx, ty, tz]`` (N, N·m; base frame, the torque about the
+        TCP) on the flange from the next step on, held until replaced; None or zeros: none."""
+        wrench = None if wrench is None else np.asarray(wrench, float).copy()
+        self.push: np.ndarray | None = wrench if wrench is not None and wrench.any() else None
+        self._xfrc[self._flange] = 0.0
+
+    def _apply_push(self) -> None:
+        """``xfrc_applied`` on the flange: the push at the TCP, moved to the flange's centre of mass
+        (the TCP offset turns with the flange, so every step)."""
+        f, t = self.push[:3], self.push[3:]
+        kin, b = self.kin, self._flange
+        xmat = self.data.xmat[b].reshape(3, 3)
+        p_tcp = self.data.xpos[b] + xmat @ kin.tcp_pos_tool0
+        self._xfrc[b, :3] = f
+        self._xfrc[b, 3:] = t + np.cross(p_tcp - self.data.xipos[b], f)
+
     def protective_stop(self, reason: str) -> None:
         """Freeze the arm where it is and halt the program (safety mode 3)."""
         self._freeze()
@@ -929,17 +972,24 @@ class Controller:
         self.stop_reason = "emergency stop"
 
     def halt_program(self, reason: str, decelerate_s: float = 0.0) -> None:
-        """The control script stops (watchdog, stopScript, disconnect): motion decelerates."""
+        """The control script stops (watchdog, stopScript, disconnect): motion decelerates, teach
+        mode ends."""
         self.program_running = False
         self.stop_reason = reason
+        self.end_teach()
         self.stop(decelerate_s)
 
-    def _freeze(self) -> None:
+    def hold_here(self) -> None:
+        """No motion, teach mode off, the reference where the arm is now."""
         self.q_ref = self.q_actual()
         self.qd_ref = np.zeros(6)
         self.motion = None
-        self.program_running = False
+        self.teaching = False
         self._write_arm_ctrl()
+
+    def _freeze(self) -> None:
+        self.hold_here()
+        self.program_running = False
 
     # --- per-step update ---------------------------------------------------------------
     def tick(self, dt: float) -> None:
@@ -948,6 +998,12 @@ class Controller:
                 and self.data.time - self.watchdog_last_kick_s > self.watchdog_period_s):
             self.watchdog_period_s = 0.0
             self.halt_program("watchdog: no kick within the period", self.stop_duration_joint(4.0))
+        if self.push is not None:
+            self._apply_push()
+        if self.teaching:
+            self._teach_step()
+            self._gripper_tick(dt)
+            return
         motion = self.motion
         if motion is not None and type(motion) is Servo and not self.precise:
             ref = motion.next_reference(self, dt)
@@ -987,6 +1043,19 @@ class Controller:
             if self.q_ref is not self._ctrl_src[0] or self.qd_ref is not self._ctrl_src[1]:
                 self._write_arm_ctrl()   # otherwise ctrl holds this q_ref already
         self._gripper_tick(dt)
+
+    def _teach_step(self) -> None:
+        """Teach mode: the reference follows the arm, checked as a moving reference is; the servos
+        damp (``TEACH_DAMPING``), gravity being the scene's to compensate."""
+        q, qd = self.q_actual(), self.qd_actual()
+        if np.any(np.abs(qd) > self.joint_speed_limit):
+            self.protective_stop("teach mode: joint speed above the limit")
+            return
+        self._check_reference(q)
+        if self.safety_mode != ur.SAFETY_MODE_NORMAL:
+            return
+        self.q_ref, self.qd_ref = q, qd
+        self._ctrl[self._arm_ctrl] = q + self._teach_qd_gain * qd
 
     def _check_reference(self, q_new) -> None:
         """Joint limits and the TCP boundary, on the reference, only when moving further out.
@@ -1066,7 +1135,7 @@ class Controller:
             kick, period = self.watchdog_last_kick_s, self.watchdog_period_s
             if not (ch is not None and ch.inside and ch.k < ch.n and self.q_ref is ch.prev and ch.dt == dt
                     and ch.tcp_version == kin.tcp_version and self.safety_mode == normal
-                    and not (watchdog and data.time - kick > period)):
+                    and self.push is None and not (watchdog and data.time - kick > period)):
                 self.tick(dt)
                 mj_step(model, data)
                 self.after_step(dt)

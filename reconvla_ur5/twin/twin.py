@@ -16,6 +16,8 @@
     twin.object_speed(name) -> (linear m/s, angular rad/s)
     twin.sleep(dt_s); twin.wait_until(sim_time_s); twin.wait_for(predicate, timeout_s); twin.sim_time_s
     twin.press_emergency_stop(); twin.release_emergency_stop(); twin.close()
+    twin.apply_external_wrench(force_n, torque_nm=(0, 0, 0)); twin.clear_external_wrench()  # a hand's push
+    twin.control.teachMode(); twin.control.endTeachMode()   # freedrive: the arm yields to the push
     twin.controller          # the Controller (state, ProtectiveStopLimits, stop_reason) — read, don't drive
 
 Clocks. ``clock="sim"``: physics advances only inside calls that wait — ``waitPeriod``
@@ -47,7 +49,11 @@ from reconvla_ur5.conventions import CAMERAS
 from reconvla_ur5.robot import ur5
 from reconvla_ur5.twin import constants as C
 from reconvla_ur5.twin import scene
-from reconvla_ur5.twin.controller import Controller, ProtectiveStopLimits
+from reconvla_ur5.twin.controller import (
+    Controller,
+    ProtectiveStopLimits,
+    validate_vector,
+)
 
 CLOCKS = ("sim", "wall")
 
@@ -222,6 +228,23 @@ class Twin:
         """Twist the button back out; recover with dashboard powerOn, brakeRelease, reuploadScript."""
         with self.lock:
             self.controller.estop_pressed = False
+
+    # --- an operator's hand on the tool ----------------------------------------------------
+    def apply_external_wrench(self, force_n: Sequence[float],
+                              torque_nm: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+        """Push the arm at the TCP as a hand on the tool does: ``force_n`` (N) and ``torque_nm``
+        (N·m, about the TCP), 3 values each in the base frame. It acts from the next physics step
+        until replaced, ``clear_external_wrench`` or ``reset``, in teach mode (the arm yields) and
+        out of it (the servos hold against it). Any thread may call it (the twin's lock)."""
+        force = validate_vector(force_n, 3, "Twin.apply_external_wrench force_n")
+        torque = validate_vector(torque_nm, 3, "Twin.apply_external_wrench torque_nm")
+        with self.lock:
+            self.controller.set_push(np.concatenate([force, torque]))
+
+    def clear_external_wrench(self) -> None:
+        """Let go: no external wrench from the next physics step on."""
+        with self.lock:
+            self.controller.set_push(None)
 
     # --- objects -------------------------------------------------------------------------
     @property
