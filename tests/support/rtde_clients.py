@@ -241,7 +241,8 @@ def joint_streams(host: str, args) -> dict:
 
 @scenario
 def speedl(host: str, args) -> dict:
-    """speedL down at 5 cm/s for 0.6 s, then speedStop: distance travelled and peak speed."""
+    """speedL down at 5 cm/s for 0.6 s, then speedStop: distance travelled and peak speed; then
+    speedL up, stopped by stopScript (the program's end stops the arm)."""
     control, receive = _connect(host, args.unlock_delay_s)
     ok = control.moveJ(START_Q, 1.0, 1.4)
     start = receive.getActualTCPPose()
@@ -253,7 +254,10 @@ def speedl(host: str, args) -> dict:
     out = {"movej_ok": ok, "speed_ok": speed_ok, "stop_ok": stop_ok, "peak_speed_mps": peak,
            "dz_m": final[2] - start[2], "dxy_m": math.hypot(final[0] - start[0], final[1] - start[1]),
            "final_speed_mps": math.hypot(*receive.getActualTCPSpeed()[:3])}
+    out["speed_up_ok"] = control.speedL([0.0, 0.0, 0.05, 0.0, 0.0, 0.0], 0.5, 0.0)
+    out["speed_up_peak_mps"] = _peak_speed(receive, 0.3)
     control.stopScript()
+    out["stop_script_stops"] = _wait(lambda: math.hypot(*receive.getActualTCPSpeed()[:3]) < 1e-3, 2.0)
     control.disconnect()
     receive.disconnect()
     return out

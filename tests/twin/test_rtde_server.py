@@ -103,13 +103,15 @@ def test_servoj_and_speedj_drive_the_joints(server):
     assert out["speedj_dq_others_rad"] < 1e-3
 
 
-def test_speedl_moves_at_the_commanded_speed_and_speed_stop_halts(server):
+def test_speedl_moves_at_the_commanded_speed_and_speed_stop_or_stop_script_halts(server):
     out = run_client("speedl", server.host)
     assert out["movej_ok"] and out["speed_ok"] and out["stop_ok"]
     assert out["peak_speed_mps"] == pytest.approx(0.05, rel=0.1)
     assert -0.06 < out["dz_m"] < -0.015
     assert out["dxy_m"] < 1e-3
     assert out["final_speed_mps"] < 2e-3
+    assert out["speed_up_ok"] and out["speed_up_peak_mps"] > 0.03
+    assert out["stop_script_stops"]   # the program's end stops the twin's arm too
 
 
 def test_async_move_reports_progress_and_stopl_halts_it(server):

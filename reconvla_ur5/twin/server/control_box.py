@@ -169,7 +169,9 @@ class ControlBox:
 
     def stop_program(self, reason: str) -> None:
         with self.lock:
-            was_running = self.runtime_state == I.RUNTIME_STATE_PLAYING
+            # A script that halted itself this cycle (stopScript, a refused command) ran until now:
+            # the twin's controller must stop too.
+            was_running = self.program is not None or self.urp_playing
             if self.program is not None:
                 self.program.halt(reason)
                 self.program = None
