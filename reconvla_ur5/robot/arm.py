@@ -11,7 +11,9 @@ and the controller's safety/runtime state, and the caller ends the episode throu
 A lost connection to the controller is a :class:`RobotFault` at the next :meth:`Arm.read` (or
 :meth:`Arm.keepalive`, while an operator decides), and :meth:`Arm.close` then sends nothing
 (ur_rtde would wait for an answer that cannot come).
-After :meth:`Arm.halt` no motion command is sent until :meth:`Arm.resume`. Every backend
+After :meth:`Arm.halt` no motion command is sent until :meth:`Arm.resume`. In teach mode
+(:meth:`Arm.teach_mode`, freedrive: an operator moves the arm by hand) none is sent either,
+until :meth:`Arm.end_teach_mode`; :meth:`Arm.halt` and :meth:`Arm.close` end it. Every backend
 call but :meth:`Arm.status`'s goes through one lock, so a watchdog thread may halt the arm
 while the loop is deciding and a panel may unlock it between episodes.
 """
@@ -168,6 +170,7 @@ class Arm:
         self._last_target: np.ndarray | None = None
         self._last_grip: int | None = None
         self._watchdog_armed = False
+        self.teaching = False   # teach mode (freedrive) is on, as far as this arm commanded it
 
     # -- checks ----------------------------------------------------------------------------
     def _diagnostics(self) -> str:
@@ -218,17 +221,51 @@ class Arm:
             self._last_grip = None
 
     def close(self) -> str | None:
-        """ur_rtde's ending: ``servoStop()`` then ``stopScript()``; returns a problem, if any."""
+        """ur_rtde's ending: ``servoStop()`` then ``stopScript()`` (in teach mode ``endTeachMode()``
+        first: a session that ends or crashes never leaves the arm limp); returns the problems, if any."""
         with self.lock:
+            teaching, self.teaching = self.teaching, False
             if not self._connected():
                 return "servoStop()/stopScript() not sent: no connection to the controller"
-            problem = None
+            problems = []
             try:
+                if teaching and self.control.endTeachMode() is not True:
+                    problems.append(f"endTeachMode() refused at close ({self._diagnostics()})")
                 if self.control.servoStop(self.servo.stop_deceleration) is not True:
-                    problem = f"servoStop() refused at close ({self._diagnostics()})"
+                    problems.append(f"servoStop() refused at close ({self._diagnostics()})")
             finally:
                 self.control.stopScript()
-            return problem
+            return "; ".join(problems) or None
+
+    # -- teach mode (freedrive) ---------------------------------------------------------
+    def teach_mode(self) -> None:
+        """Freedrive: the controller lets an operator move the arm by hand (gravity compensated,
+        damped) until :meth:`end_teach_mode`, :meth:`halt`, :meth:`close`, a protective stop or the
+        program's end. Motion commands are refused meanwhile; the gripper still obeys. With
+        ``servo.controller_watchdog_hz`` the controller watchdog is armed here: call
+        :meth:`keepalive` at that rate, so that a recorder that dies ends teach mode (the program
+        stops). :class:`RobotFault` when the controller refuses (e.g. its program is not running:
+        :meth:`start` first)."""
+        with self.lock:
+            self._arm_watchdog()
+            self._check(self.control.teachMode(), "teachMode()")
+            self.teaching = True
+
+    def end_teach_mode(self) -> None:
+        """Leave freedrive: the arm holds where the hand left it, and the next servo stream starts
+        from there. :class:`RobotFault` when the controller refuses (teach mode is over then too:
+        its program has stopped)."""
+        with self.lock:
+            self.teaching = False
+            self._last_target = None
+            self._check(self.control.endTeachMode(), "endTeachMode()")
+
+    def _arm_watchdog(self) -> None:
+        """Arm the controller watchdog when configured, once per start (with the first motion or
+        teach mode, not at start: the first decision, model warm-up, may take longer)."""
+        if self.servo.controller_watchdog_hz > 0 and not self._watchdog_armed:
+            self._check(self.control.setWatchdog(self.servo.controller_watchdog_hz), "setWatchdog()")
+            self._watchdog_armed = True
 
     # -- reading ---------------------------------------------------------------------------
     def read(self) -> RobotState:
@@ -275,14 +312,12 @@ class Arm:
             with self.lock:
                 if self.halted:
                     raise RobotFault("motion requested while halted")
+                if self.teaching:
+                    raise RobotFault("motion requested in teach mode (end_teach_mode first)")
                 if self._interrupt.is_set():
                     self._check(self.control.servoStop(self.servo.stop_deceleration), "servoStop() on interrupt")
                     break
-                if self.servo.controller_watchdog_hz > 0 and not self._watchdog_armed:
-                    # Armed with the first motion, not at start: the first decision (model
-                    # warm-up) may take longer than the watchdog allows.
-                    self._check(self.control.setWatchdog(self.servo.controller_watchdog_hz), "setWatchdog()")
-                    self._watchdog_armed = True
+                self._arm_watchdog()
                 t_cycle = self.control.initPeriod()
                 self._check(self.control.servoL(pose.tolist(), *params), "servoL()")
                 sent = pose
@@ -337,10 +372,13 @@ class Arm:
         return Sent(None, sent, None, len(periods), periods)
 
     def halt(self) -> None:
-        """Stop motion and block further motion commands: ``servoStop``, else ``stopL``.
-        Never a protective stop — the controller stays active and waits for the operator."""
+        """Stop motion and block further motion commands: in teach mode ``endTeachMode`` (the arm
+        holds where the hand left it), then ``servoStop``, else ``stopL``. Never a protective
+        stop — the controller stays active and waits for the operator."""
         with self.lock:
             self.halted = True
+            if self.teaching:
+                self.end_teach_mode()
             if self.control.servoStop(self.servo.stop_deceleration) is True:
                 return
             ok = self.control.stopL(self.servo.stop_deceleration)
@@ -369,8 +407,8 @@ class Arm:
         self._interrupt.set()
 
     def keepalive(self) -> None:
-        """Kick the controller watchdog without moving (while the operator decides); a lost
-        connection ends the wait as a :class:`RobotFault`."""
+        """Kick the controller watchdog without moving (while the operator decides, or moves the
+        arm in teach mode); a lost connection ends the wait as a :class:`RobotFault`."""
         with self.lock:
             if not self._connected():
                 raise RobotFault(CONTROLLER_LOST)

@@ -42,7 +42,8 @@ DASHBOARD_PORT, RTDE_PORT = 29999, 30004
 # that only send, and the ones that wait for its answer with how long each may (s). Stops take
 # well under a second; reuploadScript waits up to 5 s for the script to run.
 SEND_ONLY = ("servoL", "kickWatchdog")
-ANSWER_TIMEOUT_S = {"servoStop": 5.0, "stopL": 5.0, "stopScript": 5.0, "setWatchdog": 5.0, "reuploadScript": 10.0}
+ANSWER_TIMEOUT_S = {"servoStop": 5.0, "stopL": 5.0, "stopScript": 5.0, "setWatchdog": 5.0, "reuploadScript": 10.0,
+                    "teachMode": 5.0, "endTeachMode": 5.0}
 # The controller streams its state at 125 / 500 Hz: no new package for this long means the link
 # or the controller is gone (its watchdog, when armed, has stopped the arm by then).
 STALE_AFTER_S = 1.0

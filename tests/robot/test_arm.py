@@ -1,6 +1,8 @@
 """The Arm wrapper on the real twin: what it sends, what it refuses, how it halts and ends,
 what it reports to an operator and how it unlocks a protective stop."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -124,3 +126,78 @@ def test_an_unlock_that_leaves_the_stop_in_place_raises(arm):
     with pytest.raises(RobotFault, match="still protective-stopped after unlockProtectiveStop") as err:
         arm.unlock_protective_stop()
     assert err.value.protective_stop and arm.status().protective_stopped
+
+
+# -- teach mode (freedrive) ------------------------------------------------------------------
+PUSH_N = (0.0, 20.0, 0.0)
+
+
+def pushed_by_hand(arm, seconds=0.5) -> np.ndarray:
+    """The twin's arm pushed sideways at the TCP for ``seconds``, then let go and at rest: the
+    TCP's displacement (m)."""
+    twin = arm.backend
+    p0 = arm.read().tcp_pose_base
+    twin.apply_external_wrench(PUSH_N)
+    twin.sleep(seconds)
+    twin.clear_external_wrench()
+    twin.sleep(0.5)
+    return arm.read().tcp_pose_base[:3] - p0[:3]
+
+
+def test_teach_mode_lets_the_hand_move_the_arm_and_refuses_motion_until_it_ends(arm):
+    arm.teach_mode()
+    assert arm.teaching and pushed_by_hand(arm)[1] > 0.03
+    state = arm.read()
+    with pytest.raises(RobotFault, match=r"motion requested in teach mode \(end_teach_mode first\)"):
+        arm.send_action([0.01, 0, 0, 0, 0, 0, 0], state, ticks=2)
+    assert arm.read().timestamp_s == state.timestamp_s   # nothing was sent
+    assert arm.gripper.move(200)                          # the gripper still obeys
+    arm.end_teach_mode()
+    assert not arm.teaching and np.linalg.norm(pushed_by_hand(arm)) < 2e-3   # held where it was left
+    here = arm.read()
+    sent = arm.send_action([0.0, 0.0, 0.01, 0, 0, 0, 0], here, ticks=13)   # from there, not from before
+    np.testing.assert_allclose(sent.target_pose[:3], here.tcp_pose_base[:3] + [0, 0, 0.01], atol=1e-9)
+
+
+def test_close_in_teach_mode_ends_it_and_the_arm_holds(arm):
+    arm.teach_mode()
+    assert arm.close() is None
+    assert not arm.teaching and not arm.backend.controller.teaching
+    assert not arm.control.isProgramRunning()
+    assert np.linalg.norm(pushed_by_hand(arm)) < 2e-3
+
+
+def test_halt_in_teach_mode_ends_it_and_the_arm_holds(arm):
+    arm.teach_mode()
+    arm.halt()
+    assert arm.halted and not arm.teaching and not arm.backend.controller.teaching
+    assert arm.control.isProgramRunning() and not arm.receive.isProtectiveStopped()
+    assert np.linalg.norm(pushed_by_hand(arm)) < 2e-3
+
+
+def test_a_refused_teach_mode_is_a_fault_with_the_controller_state(arm):
+    arm.control.stopScript()
+    with pytest.raises(RobotFault, match=r"teachMode\(\) returned False \(safety_mode=1 \(NORMAL\) runtime_state=1"):
+        arm.teach_mode()
+    assert not arm.teaching
+    arm.backend.control.reuploadScript()
+    arm.teach_mode()
+    arm.control.triggerProtectiveStop()
+    with pytest.raises(RobotFault, match=r"endTeachMode\(\) returned False") as err:
+        arm.end_teach_mode()
+    assert err.value.protective_stop and not arm.teaching
+
+
+def test_teach_mode_arms_the_controller_watchdog_so_a_dead_recorder_ends_it():
+    cfg = load_config()
+    cfg = dataclasses.replace(cfg, servo=dataclasses.replace(cfg.servo, controller_watchdog_hz=10.0))
+    with Twin(control_rate_hz=cfg.servo.rate_hz) as twin:
+        arm = make_arm(cfg, twin)
+        arm.start()
+        arm.teach_mode()
+        for _ in range(10):        # a recorder that keeps the controller informed: 1 s in teach mode
+            twin.sleep(0.05)
+            arm.keepalive()
+        assert twin.controller.teaching
+        twin.sleep(0.2)            # the recorder died: the watchdog stops the program
+        assert not twin.controller.teaching and not twin.controller.program_running
