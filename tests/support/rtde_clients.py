@@ -6,7 +6,9 @@ these in subprocesses under a timeout, because ur_rtde's ``RTDEReceiveInterface`
 constructor waits forever for the first data package.
 
 Every ur_rtde return value is recorded, never assumed: a scenario reports what happened
-and the caller decides whether that is right.
+and the caller decides whether that is right. Interactive scenarios (teach, teach_servo,
+arm_teach) stop at named steps for the driving test (``_pause``; ``support.twin_server.
+InteractiveClient`` drives them), which acts on the twin of its in-process server meanwhile.
 """
 
 from __future__ import annotations
@@ -61,6 +63,15 @@ def _wait(predicate, timeout_s: float, period_s: float = 0.005) -> bool:
             return True
         time.sleep(period_s)
     return bool(predicate())
+
+
+def _pause(step: str) -> None:
+    """An interactive scenario's step: one JSON line ``{"pause": step}`` tells the driving test
+    where the client stands, then the client waits for its go-ahead (a line on stdin) while the
+    test acts on the twin (pushes the arm of its in-process twin-server)."""
+    print(json.dumps({"pause": step}), flush=True)
+    if not sys.stdin.readline():
+        raise RuntimeError(f"{step}: the driving test closed stdin")
 
 
 def _peak_speed(receive, duration_s: float) -> float:
@@ -486,6 +497,85 @@ def round_trip(host: str, args) -> dict:
     receive.disconnect()
     return {"rtt_s": rtts, "server_steps_s": [b - a for a, b in zip(stamps, stamps[1:])],
             "arrival_steps_s": [b - a for a, b in zip(arrivals, arrivals[1:])], "duration_s": args.duration_s}
+
+
+@scenario
+def teach(host: str, args) -> dict:
+    """Teach mode, interactive (``_pause``; the test pushes the arm at every pause and lets it
+    come to rest): the arm yields, endTeachMode holds it, teachMode again, then stopScript."""
+    control, receive = _connect(host, args.unlock_delay_s)
+    out: dict = {"teach_ok": control.teachMode(), "start": receive.getActualTCPPose()}
+    _pause("teaching")
+    out["pushed"] = receive.getActualTCPPose()
+    out["end_ok"] = control.endTeachMode()
+    out["ended"] = receive.getActualTCPPose()
+    _pause("ended")
+    out["held"] = receive.getActualTCPPose()
+    out["teach_again_ok"] = control.teachMode()
+    control.stopScript()
+    out["running_after_stop"] = control.isProgramRunning()
+    out["end_after_stop_ok"] = control.endTeachMode()   # no script to take it
+    out["stopped"] = receive.getActualTCPPose()
+    _pause("stopped")
+    out["after_stop"] = receive.getActualTCPPose()
+    control.disconnect()
+    receive.disconnect()
+    return out
+
+
+@scenario
+def teach_servo(host: str, args) -> dict:
+    """A servoL in teach mode: the twin refuses it and the program stops, ending teach mode
+    (interactive: the test pushes the arm at the pause)."""
+    control, receive = _connect(host, args.unlock_delay_s)
+    out: dict = {"teach_ok": control.teachMode()}
+    pose = receive.getActualTCPPose()
+    out["servo_sent"] = control.servoL(pose, 0.5, 0.5, 1.0 / args.rate_hz, 0.1, 300)
+    out["program_stopped"] = _wait(lambda: not control.isProgramRunning(), 2.0)
+    out["stopped"] = receive.getActualTCPPose()
+    _pause("stopped")
+    out["after_stop"] = receive.getActualTCPPose()
+    control.disconnect()
+    receive.disconnect()
+    return out
+
+
+@scenario
+def arm_teach(host: str, args) -> dict:
+    """``Arm.teach_mode`` through the ur_rtde backend, interactive (the test pushes the arm at
+    each pause): motion refused in teach mode, a step from where the hand left the arm after
+    ``end_teach_mode``, ``close()`` in teach mode ending it."""
+    from reconvla_ur5.control.config import load_config
+    from reconvla_ur5.robot.arm import RobotFault, make_arm
+    from reconvla_ur5.robot.ur_rtde_backend import URRTDEBackend
+
+    backend = URRTDEBackend(host)
+    arm = make_arm(load_config(), backend)
+    arm.start()
+    arm.teach_mode()
+    out: dict = {"start": arm.read().tcp_pose_base.tolist()}
+    _pause("teaching")
+    state = arm.read()
+    out["pushed"] = state.tcp_pose_base.tolist()
+    try:
+        arm.hold(state, 2)
+        out["hold_in_teach"] = None
+    except RobotFault as err:
+        out["hold_in_teach"] = str(err)
+    arm.end_teach_mode()
+    sent = arm.send_action([0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.0], arm.read(), ticks=13)
+    for _ in range(3):
+        arm.hold(arm.read(), 13)
+    out["target"] = sent.target_pose.tolist()
+    out["stepped"] = arm.read().tcp_pose_base.tolist()
+    arm.teach_mode()
+    out["close_problem"] = arm.close()
+    out["running_after_close"] = backend.control.isProgramRunning()
+    out["closed"] = backend.receive.getActualTCPPose()
+    _pause("closed")
+    out["after_close"] = backend.receive.getActualTCPPose()
+    backend.disconnect()
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,15 +9,24 @@
 
     host = free_loopback_host()   # a random 127.x address whose ports are free now
 
-Each server is its own process (its own twin, physics thread and GIL), listening on
+    with serve_in_process(host) as twin:                  # the server in this process's threads
+        with InteractiveClient("teach", host) as client:  # a scenario that waits at its steps
+            client.wait("teaching"); twin.apply_external_wrench(...); client.go()
+        result = client.result
+
+Each subprocess server is its own process (its own twin, physics thread and GIL), listening on
 29999 / 30003 / 30004 of its 127.x address (and 63352 with ``extra_args=("--gripper",)``),
 so several run side by side on different addresses. On leaving the block the process gets
-SIGTERM, then SIGKILL after 5 s.
+SIGTERM, then SIGKILL after 5 s. ``serve_in_process`` runs the same server class in threads of
+the test's process instead, so that the test holds its twin (to push the arm); ur_rtde's
+clients must then run in a subprocess (their constructors wait for the first data package
+holding the interpreter lock, which the in-process server needs to send it).
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import random
 import selectors
@@ -28,8 +37,9 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Self
 
+from reconvla_ur5.robot import ur5
 from reconvla_ur5.twin.server import READY_LINE
 from reconvla_ur5.twin.server.net import loopback_host
 
@@ -139,3 +149,70 @@ def stop_process(proc: subprocess.Popen) -> None:
             proc.wait(timeout=5.0)
     if proc.stdout is not None:
         proc.stdout.close()
+
+
+@contextlib.contextmanager
+def serve_in_process(host: str, *, series: str = "cb", unlock_delay_s: float = 1.0,
+                     gripper: bool = True) -> Iterator:
+    """The twin-server's own classes on ``host`` in this process: a wall-clock twin (yielded;
+    its methods take its lock, so the test may push its arm while clients drive it) behind
+    ``TwinServer``. Closed, and its ports released, on leaving the block."""
+    from reconvla_ur5.twin.server.server import TwinServer
+    from reconvla_ur5.twin.twin import Twin
+
+    loopback_host(host)
+    with (Twin(clock="wall", control_rate_hz=ur5.CONTROL_RATE_HZ[series]) as twin,
+          TwinServer(twin, host=host, series=series, unlock_delay_s=unlock_delay_s, gripper=gripper)):
+        yield twin
+
+
+class InteractiveClient:
+    """One interactive ``rtde_clients.py`` scenario in a subprocess: :meth:`wait` for its next
+    step (its ``{"pause": step}`` line), act, :meth:`go` on; ``result`` is its final JSON object
+    once the block ends. Every wait is bounded; on leaving the block the process is stopped."""
+
+    def __init__(self, scenario: str, host: str, *args: str, timeout_s: float = 30.0):
+        self.timeout_s = timeout_s
+        self.result: dict | None = None
+        self.output: list[str] = []
+        self.process = subprocess.Popen(client_command(scenario, host, *args), stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    def _next_object(self) -> dict:
+        """The next JSON object the client prints (ur_rtde's own messages in between are kept)."""
+        deadline = time.monotonic() + self.timeout_s
+        with selectors.DefaultSelector() as sel:
+            sel.register(self.process.stdout, selectors.EVENT_READ)
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0 or not sel.select(timeout=left):
+                    raise TimeoutError(f"client silent for {self.timeout_s:.0f} s; output:\n" + "\n".join(self.output))
+                line = self.process.stdout.readline()
+                if not line:
+                    raise RuntimeError(f"client exited ({self.process.wait()}); output:\n" + "\n".join(self.output))
+                self.output.append(line.rstrip("\n"))
+                if line.startswith("{"):
+                    return json.loads(line)
+
+    def wait(self, step: str) -> None:
+        got = self._next_object()
+        if got.get("pause") != step:
+            raise AssertionError(f"expected the client at {step!r}, got {got}; output:\n" + "\n".join(self.output))
+
+    def go(self) -> None:
+        self.process.stdin.write("\n")
+        self.process.stdin.flush()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        try:
+            if exc_type is None:
+                self.result = self._next_object()
+                if self.process.wait(timeout=self.timeout_s) != 0:
+                    raise RuntimeError("client failed; output:\n" + "\n".join(self.output))
+        finally:
+            if self.process.stdin is not None:
+                self.process.stdin.close()
+            stop_process(self.process)

@@ -199,6 +199,10 @@ class ControlScript:
                 self._async_done = twin.async_progress_check()
             else:
                 self._blocking = twin.motion_done_check()
+        elif cmd == R.TEACH_MODE:
+            self._require(twin.teach_mode(), "teach_mode")
+        elif cmd == R.END_TEACH_MODE:
+            self._require(twin.end_teach_mode(), "end_teach_mode")
         elif cmd == R.SET_TCP:
             self._require(twin.set_tcp(self._in_vec6(0)), "set_tcp")
         elif cmd == R.GET_TCP_OFFSET:

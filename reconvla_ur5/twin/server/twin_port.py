@@ -153,6 +153,15 @@ class TwinPort:
             return bool(self.control.stopJ(deceleration, True))
         return bool(self.control.stopL(deceleration, True))
 
+    def teach_mode(self) -> bool:
+        """Freedrive until ``end_teach_mode`` or the program's end; False when the arm may not move.
+        The twin refuses motion commands meanwhile."""
+        return bool(self.control.teachMode())
+
+    def end_teach_mode(self) -> bool:
+        """The arm holds where it is (True when not in teach mode too)."""
+        return bool(self.control.endTeachMode())
+
     def protective_stop(self) -> None:
         self.control.triggerProtectiveStop()
 
