@@ -20,7 +20,7 @@ import numpy as np
 PHYSICS_DT_S = 0.002  # one physics step; the controller runs every step (500 Hz)
 
 # Teach mode (freedrive): viscous damping of each arm joint while the arm yields to a push
-# (N·m·s/rad); gravity is compensated. A 20 N push at the TCP near home moves it at 0.15–0.25
+# (N·m·s/rad); gravity is compensated. A 20 N push at the TCP near home moves it at 0.15–0.3
 # m/s; let go, it coasts under 2 cm and is at rest (< 3 mm/s) within 0.3 s.
 TEACH_DAMPING_NMS_PER_RAD = (100.0, 100.0, 50.0, 8.0, 8.0, 8.0)
 
