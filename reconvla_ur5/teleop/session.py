@@ -148,6 +148,7 @@ class RecordingSession:
                     reached = state.tcp_pose_base if sent.target_pose is None else sent.target_pose
                     self._add(state, images, action_from_target(state.tcp_pose_base, reached, self._grip))
                 else:
+                    self.arm.keepalive()   # teach mode arms the controller's watchdog: a dead recorder ends it
                     self.arm.command_grip(self._grip)
                     if self._pending is not None:   # the previous decision's motion, now known
                         before, its_images, grip = self._pending

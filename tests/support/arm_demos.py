@@ -37,9 +37,9 @@ class Recorder:
     _new: queue.SimpleQueue = field(default_factory=queue.SimpleQueue)
 
     @classmethod
-    def start(cls, host: str, config: Path, out: Path, *extra: str) -> Recorder:
+    def start(cls, host: str, config: Path, out: Path, *extra: str, teleop: str = "keyboard") -> Recorder:
         cmd = [sys.executable, "-m", "reconvla_ur5.cli", "record-demos", "--robot", "ur5", "--host", host,
-               "--config", str(config), "--teleop", "keyboard", "--task", TASK, "--out", str(out), *extra]
+               "--config", str(config), "--teleop", teleop, "--task", TASK, "--out", str(out), *extra]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         rec = cls(subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                    text=True, env=env))
@@ -98,14 +98,21 @@ class ArmDemos:
     lines: list[str]              # both sessions' stderr
 
 
-def record_with_a_kill(folder: Path) -> ArmDemos:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
+def arm_cell(folder: Path) -> tuple[str, Path]:
+    """``(host, config)``: a free 127.x address and a ur5 cell's configuration naming it, its
+    two cameras video files in ``folder``."""
     for cam in ("scene", "wrist"):
         write_video(folder / f"{cam}.avi", n_frames=20, size=(64, 64), fps=30.0)
     host = free_loopback_host()
     config = folder / "cell.toml"
     config.write_text(ur5_config(host=host, servo="controller_watchdog_hz = 2.0\n"))
+    return host, config
+
+
+def record_with_a_kill(folder: Path) -> ArmDemos:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    host, config = arm_cell(folder)
     out = folder / "demos"
     with start_twin_server(host, series="cb", extra_args=("--gripper",)):
         first = Recorder.start(host, config, out)
