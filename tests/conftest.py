@@ -23,7 +23,7 @@ def _scheduling_stays_normal():
 
 @pytest.fixture(scope="session")
 def arm_demos(tmp_path_factory):
-    """Two episodes recorded through ``record-demos --robot ur5 --teleop keyboard`` against the
+    """Four episodes recorded through ``record-demos --robot ur5 --teleop keyboard`` against the
     twin-server, the first session killed mid-episode (``support.arm_demos``); shared by the
     recorder's tests and the fine-tune test, which trains on them."""
     from support.arm_demos import record_with_a_kill

@@ -37,6 +37,10 @@ FPS = 10
 ROBOT_TYPE = "ur5"
 SUMMARY = "summary.json"
 SOURCE = "arm"   # summary["source"]: recorded on an arm (or the twin-server), not by the twin's expert
+# The save shares the recording computer with the servo stream and ur_rtde's threads: one
+# encoder thread, and the worker niced (_prepare_worker), so the stream keeps its core.
+ENCODER_THREADS = 1
+WORKER_NICE = 10
 
 
 class EpisodeStore:
@@ -145,10 +149,10 @@ class EpisodeStore:
         repo_id = f"local/{self.root.name}"
         if self.root.exists():
             shutil.copytree(self.root, staging)
-            dataset = LeRobotDataset.resume(repo_id, root=staging, video_backend="pyav")
+            dataset = LeRobotDataset.resume(repo_id, root=staging, video_backend="pyav", encoder_threads=ENCODER_THREADS)
         else:
             dataset = LeRobotDataset.create(repo_id=repo_id, fps=self.fps, root=staging, robot_type=ROBOT_TYPE,
-                                            use_videos=True, video_backend="pyav",
+                                            use_videos=True, video_backend="pyav", encoder_threads=ENCODER_THREADS,
                                             features=demo_features(CAMERAS, self.image_hw))
         try:
             for frame in frames:
@@ -173,8 +177,10 @@ class EpisodeStore:
 
 def _prepare_worker() -> None:
     """The worker ignores SIGINT — Ctrl-C in a terminal signals the whole process group, and the
-    session ends through its own handler, waiting for the saves — and imports the writer."""
+    session ends through its own handler, waiting for the saves — runs below the recorder's
+    priority and imports the writer."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.nice(WORKER_NICE)
     import lerobot.datasets.lerobot_dataset  # noqa: F401
 
 

@@ -4,7 +4,8 @@ written into the program's stdin (the keyboard device reads a pipe as it reads a
 
 :func:`record_with_a_kill` makes the shared set of the tests: a first session saves one
 episode and is killed (SIGKILL) in the middle of the next; a second session resumes the set
-and saves another. What each step left is returned, for the tests to check.
+and saves three more (four: the fewest a CQR calibration splits into fit, early-stopping, calibration
+and test episodes). What each step left is returned, for the tests to check.
 """
 
 from __future__ import annotations
@@ -100,12 +101,13 @@ class ArmDemos:
 
 def arm_cell(folder: Path) -> tuple[str, Path]:
     """``(host, config)``: a free 127.x address and a ur5 cell's configuration naming it, its
-    two cameras video files in ``folder``."""
+    two cameras video files in ``folder``. The controller's watchdog at 0.5 Hz, not a cell's 2 Hz:
+    on a test machine shared by other runs the recorder's servo stream can pause for 0.5 s."""
     for cam in ("scene", "wrist"):
         write_video(folder / f"{cam}.avi", n_frames=20, size=(64, 64), fps=30.0)
     host = free_loopback_host()
     config = folder / "cell.toml"
-    config.write_text(ur5_config(host=host, servo="controller_watchdog_hz = 2.0\n"))
+    config.write_text(ur5_config(host=host, servo="controller_watchdog_hz = 0.5\n"))
     return host, config
 
 
@@ -133,6 +135,10 @@ def record_with_a_kill(folder: Path) -> ArmDemos:
         second = Recorder.start(host, config, out, "--resume")
         second.wait_for("ready:")
         second.episode("d")
-        second.wait_for("saving episode")
+        second.wait_for("saved episode 1")
+        second.episode("s")
+        second.wait_for("saved episode 2")
+        second.episode("a")
+        second.wait_for("saving episode of")
         resumed_rc = second.finish()
     return ArmDemos(out, killed_rc, after_kill, staging, resumed_rc, first.lines + second.lines)

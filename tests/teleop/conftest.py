@@ -14,7 +14,7 @@ def cell(tmp_path):
         write_video(tmp_path / f"{cam}.avi", n_frames=20, size=(64, 64), fps=30.0)
     host = free_loopback_host()
     config = tmp_path / "cell.toml"
-    config.write_text(ur5_config(host=host, servo="controller_watchdog_hz = 2.0\n",
+    config.write_text(ur5_config(host=host, servo="controller_watchdog_hz = 0.5\n",
                                  extra="[teleop]\nmax_speed_m_s = 0.1\nmax_accel_m_s2 = 0.5\n"))
     with start_twin_server(host, series="cb", extra_args=("--gripper",)) as server:
         yield host, config, server
