@@ -31,6 +31,7 @@ from reconvla_ur5.conventions import CAMERAS
 from reconvla_ur5.control.operator import LoopStatus
 from reconvla_ur5.panel import protocol as p
 from reconvla_ur5.panel.feed import candidate_paths, series
+from reconvla_ur5.panel.twin_scene import TwinNodes
 from reconvla_ur5.access import token_matches
 from reconvla_ur5.robot import interface as ur
 
@@ -41,7 +42,6 @@ log = logging.getLogger(__name__)
 HEAVY_PERIOD_S = 0.5
 ZONE_COLOURS = {"safe": "#2f9e44", "warning": "#f08c00", "failure": "#e03131"}
 CHOSEN_RGB = (30, 120, 255)
-OBJECT_MOVE_M, OBJECT_TURN = 5e-4, 2e-3  # smallest object move (m, quaternion component) sent to browsers
 BASE_LINK_WXYZ = (0.0, 0.0, 0.0, 1.0)  # URDF base_link is UR's Base turned by π about z (twin/constants.py)
 HISTORY = 600  # plotted steps (one minute at 10 Hz)
 CLOSE_UP = (np.array([0.04, 0.0, 0.0]), np.array([0.06, -0.32, 0.1]))  # look-at and eye offsets from the TCP (m): from the side
@@ -155,8 +155,7 @@ class Page:
         self._snap = p.Snapshot()
         self._plots_at = 0.0
         self._twin_id = None
-        self._twin_root = None
-        self._object_nodes: dict = {}
+        self._twin: TwinNodes | None = None
         self._tcp_position: np.ndarray | None = None  # of the last step that reported one
 
     # ------------------------------------------------------------------ lifecycle
@@ -369,17 +368,13 @@ class Page:
         refreshed while it runs."""
         if snap.twin_id != self._twin_id:
             self._twin_id = snap.twin_id
-            if self._twin_root is not None:
-                self._twin_root.remove()  # children go with it
-                self._twin_root, self._object_nodes = None, {}
+            if self._twin is not None:
+                self._twin.remove()
+                self._twin = None
             if snap.twin is not None:
-                self._twin_root, self._object_nodes = _add_twin_scene(self.server.scene, snap.twin)
-        for name, (pos, quat) in snap.objects.items():
-            node = self._object_nodes.get(name)
-            # resting objects jitter by micrometres: only a visible move is worth a message
-            if node is not None and (np.abs(np.asarray(pos) - node.position).max() > OBJECT_MOVE_M
-                                     or np.abs(np.asarray(quat) - node.wxyz).max() > OBJECT_TURN):
-                node.position, node.wxyz = pos, quat
+                self._twin = TwinNodes(self.server.scene, snap.twin)
+        if self._twin is not None:
+            self._twin.move(snap.objects)
 
 
 def status_markup(st: dict) -> str:
@@ -419,22 +414,3 @@ def progress_markup(trial: dict | None) -> str:
     if trial.get("next_setup"):
         text += f"  \n**Next set-up:** {trial['next_setup']}"
     return text
-
-
-def _add_twin_scene(scene, geoms: tuple[p.TwinGeom, ...]):
-    """The twin's table and free objects as viser primitives: ``(root node, {object: node})``."""
-    root = scene.add_frame("/twin", show_axes=False)
-    nodes = {}
-    for i, g in enumerate(geoms):
-        if g.parent != "table" and g.parent not in nodes:
-            nodes[g.parent] = scene.add_frame(f"/twin/objects/{g.parent}", show_axes=False)
-        parent = "/twin/table" if g.parent == "table" else f"/twin/objects/{g.parent}"
-        pose = {"wxyz": np.asarray(g.wxyz), "position": np.asarray(g.position)}
-        name = f"{parent}/g{i}"
-        if g.kind == "box":
-            scene.add_box(name, color=g.rgb, dimensions=2 * np.asarray(g.size), **pose)
-        elif g.kind == "cylinder":
-            scene.add_cylinder(name, radius=float(g.size[0]), height=float(2 * g.size[1]), color=g.rgb, **pose)
-        elif g.kind == "sphere":
-            scene.add_icosphere(name, radius=float(g.size[0]), color=g.rgb, **pose)
-    return root, nodes

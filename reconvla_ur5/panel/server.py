@@ -29,11 +29,12 @@ from collections import deque
 from typing import Callable
 
 from reconvla_ur5.control.config import MAX_K
-from reconvla_ur5.control.operator import LoopStatus, OperatorChannel, Request, SceneView, Trial, TrialView
+from reconvla_ur5.control.operator import LoopStatus, OperatorChannel, Request, Trial, TrialView
 from reconvla_ur5.panel import protocol as p
 from reconvla_ur5.panel.feed import PanelFeed
 from reconvla_ur5.panel.page import HEAVY_PERIOD_S, run_page
 from reconvla_ur5.panel.protocol import Choices, RunSettings
+from reconvla_ur5.panel.twin_scene import twin_scene
 from reconvla_ur5.robot.ur5 import UNLOCK_DELAY_S
 from reconvla_ur5.access import require_token_for
 
@@ -349,25 +350,3 @@ def setup_instruction(task_name: str, seed: int) -> str:
     layout = sample_layout(load_task(task_name), seed)
     return "; ".join(f"{name} at x={x:.3f} m, y={y:.3f} m, yaw={np.degrees(yaw):.0f}°"
                      for name, (x, y, yaw) in layout.items())
-
-
-def twin_scene(scene: SceneView) -> tuple[p.TwinGeom, ...]:
-    """The twin's table and free objects as primitives in their bodies' frames."""
-    import mujoco
-
-    m = scene.model
-    # Keyed by int: model.geom_type holds numpy ints, which never equal an mjtGeom key (a
-    # dict keyed by mjtGeom left the panel's 3D view without table and objects).
-    kinds = {int(mujoco.mjtGeom.mjGEOM_BOX): "box", int(mujoco.mjtGeom.mjGEOM_CYLINDER): "cylinder",
-             int(mujoco.mjtGeom.mjGEOM_SPHERE): "sphere"}
-    bodies = {0: "table"} | {m.body(name).id: name for name in scene.object_names}
-    geoms = []
-    for g in range(m.ngeom):
-        parent = bodies.get(int(m.geom_bodyid[g]))
-        kind = kinds.get(int(m.geom_type[g]))
-        if parent is None or (parent == "table" and m.geom(g).name != "table") or kind is None:
-            continue
-        geoms.append(p.TwinGeom(parent=parent, kind=kind, size=tuple(map(float, m.geom_size[g])),
-                                rgb=tuple(int(255 * c) for c in m.geom_rgba[g][:3]),
-                                position=tuple(map(float, m.geom_pos[g])), wxyz=tuple(map(float, m.geom_quat[g]))))
-    return tuple(geoms)

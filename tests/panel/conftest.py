@@ -7,7 +7,6 @@ the panel drives ``reconvla-ur5 run``'s own ``run_episodes`` exactly as the CLI 
 from __future__ import annotations
 
 import dataclasses
-import os
 import sys
 from pathlib import Path
 
@@ -16,10 +15,6 @@ import pytest
 import torch
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts" / "panel"
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--headless", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 "--no-first-run"]
 
 
 def build_cell(folder: Path, *, drift_m: float = 0.004, step_std_m: float = 0.003, smd_threshold: float | None = None,
@@ -87,15 +82,16 @@ def still_cell(tmp_path_factory):
 @pytest.fixture(scope="module")
 def browser():
     """One headless Debian chromium for the module (Playwright)."""
-    from playwright.sync_api import sync_playwright
-
-    if not os.path.exists(CHROMIUM):
-        pytest.fail(f"{CHROMIUM} missing: scripts/setup.sh installs Debian's chromium for these tests")
     import tempfile
 
+    from playwright.sync_api import sync_playwright
+    from support.browser import launch_chromium
+
     with tempfile.TemporaryDirectory() as profile, sync_playwright() as pw:
-        ctx = pw.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, args=CHROMIUM_ARGS,
-                                                    headless=True, viewport={"width": 1280, "height": 860})
+        try:
+            ctx = launch_chromium(pw, profile, viewport={"width": 1280, "height": 860})
+        except FileNotFoundError as missing:
+            pytest.fail(str(missing))
         ctx.set_default_timeout(60_000)  # no Playwright call may wait for ever on a starved renderer
         yield ctx
         ctx.close()

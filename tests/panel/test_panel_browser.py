@@ -20,10 +20,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from playwright.sync_api import expect
+from support.viser_scene import ReceivedScene
 
 from reconvla_ur5.control import records as rec
 from reconvla_ur5.control.operator import OperatorChannel
 from reconvla_ur5.control.episode import run_episodes
+from reconvla_ur5.envs.objects import catalogue_entry
 from reconvla_ur5.panel.page import CHOSEN_RGB
 from reconvla_ur5.panel.protocol import Choices, RunSettings
 from reconvla_ur5.panel.server import Panel
@@ -221,6 +223,64 @@ def test_page_shows_robot_candidates_plots_and_cameras(browser, serve, cell, art
     assert 256 in widths  # scene | wrist side by side, 128 px each
     assert "zone" in page.locator("#reconvla-status").inner_text()
     assert page.get_by_text("Task", exact=True).count() == 1  # `run --panel` offers the run settings
+    page.close()
+
+
+def object_geoms(nodes: dict, name: str) -> list[str]:
+    """The page's primitives of twin object ``name`` (its frame's children)."""
+    return [k for k in nodes if k.startswith(f"/twin/objects/{name}/")]
+
+
+def test_the_3d_view_holds_the_twins_table_and_objects_and_they_follow_the_sim(browser, serve, still_cell,
+                                                                               artifacts):
+    """The scene the arm acts in, as the page holds it (the viser messages the browser
+    received, replayed): the twin's table and every object where the twin has them, with their
+    shapes and sizes, for a page that connects after the run began (``--panel-autostart``);
+    an object the simulation moves moves in the view, the table stays."""
+    s = serve(cfg=still_cell, max_steps=100_000)
+    s.panel.start_run_now(RunSettings(k=4))
+    s.wait(lambda: len(s.records) >= 3, what="3 steps")
+    twin = s.channel.trial_view.scene
+    page = browser.new_page()
+    seen = ReceivedScene(page)
+    connect(page, s)
+
+    def at(nodes, name, pos, tol_m=2e-3):  # every primitive of the object at its simulated place
+        geoms = object_geoms(nodes, name)
+        return bool(geoms) and all(np.abs(seen.world_pose(g, nodes)[0] - pos).max() < tol_m for g in geoms)
+
+    poses = {n: twin.object_pose(n) for n in twin.object_names}
+    nodes = seen.wait_for(lambda n: all(at(n, name, pos) for name, (pos, _) in poses.items()))
+    m = twin.model
+    table = m.geom("table")
+    tables = [k for k in nodes if k.startswith("/twin/table/")]
+    assert len(tables) == 1, f"the page holds no table (or several): {sorted(nodes)}"
+    table_node = tables[0]
+    assert nodes[table_node]["type"] == "BoxMessage"
+    assert nodes[table_node]["props"]["dimensions"] == pytest.approx(2 * table.size)
+    assert seen.world_pose(table_node, nodes)[0] == pytest.approx(table.pos, abs=1e-6)
+    for name, (pos, quat) in poses.items():
+        entry, geoms = catalogue_entry(name), object_geoms(nodes, name)
+        assert len(geoms) == 1, f"the page holds no {name} (or several primitives): {sorted(nodes)}"
+        geom = geoms[0]
+        props, (shown_pos, shown_quat) = nodes[geom]["props"], seen.world_pose(geom, nodes)
+        assert nodes[geom]["type"] == {"box": "BoxMessage", "cylinder": "CylinderMessage"}[entry.shape]
+        if entry.shape == "box":
+            assert props["dimensions"] == pytest.approx(2 * np.asarray(entry.size))
+        else:
+            assert (props["radius"], props["height"]) == pytest.approx((entry.size[0], 2 * entry.size[1]))
+        assert shown_pos == pytest.approx(pos, abs=2e-3), name
+        assert abs(np.dot(shown_quat, quat)) == pytest.approx(1.0, abs=1e-4), name  # q and -q: one rotation
+    # the simulation moves an object (teleported onto a free part of the table): the view follows
+    name = twin.object_names[0]
+    goal = np.array([0.65, 0.35, poses[name][0][2]])
+    twin.set_object_pose(name, goal, poses[name][1])
+    moved = seen.wait_for(lambda n: at(n, name, goal))
+    assert at(moved, name, goal), (name, goal, [seen.world_pose(g, moved)[0] for g in object_geoms(moved, name)])
+    assert seen.world_pose(table_node, moved)[0] == pytest.approx(table.pos, abs=1e-6)
+    shot = page.screenshot()
+    for folder in artifacts:
+        (folder / "panel-twin-scene.png").write_bytes(shot)
     page.close()
 
 

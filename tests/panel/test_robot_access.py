@@ -14,7 +14,8 @@ from reconvla_ur5.envs.task_env import TaskEnv
 from reconvla_ur5.panel import protocol as p
 from reconvla_ur5.panel import server
 from reconvla_ur5.envs.objects import catalogue_entry
-from reconvla_ur5.panel.server import Panel, twin_scene
+from reconvla_ur5.panel.server import Panel
+from reconvla_ur5.panel.twin_scene import twin_scene
 from reconvla_ur5.robot import interface as ur
 
 TASK = "wipes_near_red_cup"
