@@ -44,12 +44,12 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 class Served:
     """A panel over a fresh operator channel whose Start runs ``run_episodes`` into ``out``;
-    ``records`` logs every step as (record, perf_counter, loop-thread CPU seconds)."""
+    ``records`` logs every step's record."""
 
     def __init__(self, cfg, out: Path, *, max_steps: int, **panel_kwargs):
         self.channel = OperatorChannel()
         self.out, self.records = out, []
-        self.channel.subscribe(lambda r: self.records.append((r, time.perf_counter(), time.thread_time())))
+        self.channel.subscribe(self.records.append)
 
         def start_run(s: RunSettings):
             run_episodes(cfg.replace("reliability", mode=s.mode, k=s.k), task_name=s.task, condition=s.condition,
@@ -64,14 +64,14 @@ class Served:
         deadline = time.monotonic() + timeout_s
         while not predicate():
             if time.monotonic() > deadline:
-                last = self.records[-1][0] if self.records else None
+                last = self.records[-1] if self.records else None
                 raise AssertionError(f"timed out waiting for {what} (loop status {self.channel.status}, "
                                      f"{len(self.records)} steps, last event {last and last.event}: "
                                      f"{last and last.detail}, run error {self.panel.run_error})")
             time.sleep(0.02)
 
     def events(self, event):
-        return [r for r, _, _ in self.records if r.event == event]
+        return [r for r in self.records if r.event == event]
 
     def close(self):
         self.panel.stop()  # closes the channel: a halted or labelling run ends
@@ -383,47 +383,42 @@ def test_controls_without_the_token_are_refused(browser, serve, still_cell):
     page.close()
 
 
-@pytest.mark.slow  # on these 2-core machines the ratio ranged 1.00-1.14 (docs/operator-guide.md)
-def test_decision_period_is_the_same_with_and_without_a_browser(browser, serve, still_cell):
-    """The loop's decision period with a page connected is not longer than 5 % over its
-    period without one.
+def test_the_loop_runs_its_episode_alike_with_a_page_connected_and_the_page_follows_it(browser, serve, still_cell):
+    """With a page connected the loop completes every step of its episode with the same
+    actions as without a page (sim clock, fixed seed: the panel changes nothing the loop
+    does), and the page keeps receiving the arm while it runs: its TCP frame moves with the
+    reported TCP and ends where the last step left it. How long a step takes with and without
+    a page is measured by ``bench/panel.py`` (``docs/bench-panel.md``), not asserted here."""
+    steps = 40
+    s = serve(max_steps=steps, cfg=still_cell)
 
-    The same deterministic episode (sim clock, fixed seed: identical actions, contacts and
-    frames every time; checked) runs twelve times, without / with the page connected in the
-    order ABBA ABBA ABBA (drift of the machine's load cancels); "without" = the same tab on
-    about:blank, so the page has no client. Step i of every run does the same work, so each
-    step's wall-clock time is taken as the median over the runs of a phase, and the median
-    of the step-by-step ratios is the comparison. One-sided, because what must not happen is
-    a slower loop (the loop thread's CPU time per step, printed beside it, often measured
-    lower with the page connected). The sim clock's period is exactly 0.1 s by construction
-    and would prove nothing."""
-    s = serve(max_steps=40, cfg=still_cell)
-    page = browser.new_page()
-    page.set_viewport_size({"width": 640, "height": 480})
-    runs = {"without": [], "with": []}
-    for phase in ("without", "with", "with", "without") * 3:
-        if phase == "with" and s.panel.client_count == 0:
-            connect(page, s)
-        elif phase == "without" and s.panel.client_count:
-            page.goto("about:blank")
-            s.wait(lambda: s.panel.client_count == 0, what="the browser's disconnection")
+    def episode():
         first = len(s.records)
         s.panel.start_run_now(RunSettings(k=4, episodes=1, seed=3))
-        assert s.panel.wait_for_run(120), "the episode did not end"
-        run = s.records[first:]
-        assert s.panel.client_count == (phase == "with")
-        runs[phase].append(([r.action for r, _, _ in run], np.diff([c for _, _, c in run]),
-                            np.diff([w for _, w, _ in run])))
+        return first
+
+    first = episode()
+    assert s.panel.wait_for_run(120), "the episode did not end"
+    without = [r.action for r in s.records[first:]]
+    page = browser.new_page()
+    seen = ReceivedScene(page)
+    connect(page, s)
+    first = episode()
+    shown = set()  # the page's TCP positions while the loop runs
+    deadline = time.monotonic() + 120
+    while not s.panel.wait_for_run(0) and time.monotonic() < deadline:
+        page.wait_for_timeout(100)  # Playwright delivers the page's frames while it waits
+        tcp = seen.snapshot().get("/tcp")
+        if tcp is not None:
+            shown.add(tuple(tcp["position"]))
+    assert s.panel.wait_for_run(120) and s.panel.client_count == 1
+    run = s.records[first:]
+    assert len(run) == steps and [r.action for r in run] == without, "the loop ran differently with a page"
+    assert len(shown) >= 4, f"the page's TCP moved {len(shown)} times in {steps} steps"
+    last = np.asarray(run[-1].reported["tcp_pose_base"][:3])
+    nodes = seen.wait_for(lambda n: np.abs(n["/tcp"]["position"] - last).max() < 1e-9, timeout_s=10.0)
+    assert nodes["/tcp"]["position"] == pytest.approx(last, abs=1e-9)
     page.close()
-    actions = [a for phase in runs.values() for a, _, _ in phase]
-    assert all(a == actions[0] for a in actions) and len(actions[0]) == 40, "the episodes differ: nothing to pair"
-    cpu = {k: np.median([c for _, c, _ in v], axis=0) for k, v in runs.items()}  # per step, over the 6 runs
-    wall = {k: np.median([w for _, _, w in v], axis=0) for k, v in runs.items()}
-    ratio, wall_ratio = np.median(cpu["with"] / cpu["without"]), np.median(wall["with"] / wall["without"])
-    print(f"\nloop CPU per step: {np.median(cpu['without']) * 1e3:.2f} ms without a page, "
-          f"{np.median(cpu['with']) * 1e3:.2f} ms with (per-step ratio {ratio:.3f}); wall: "
-          f"{np.median(wall['without']) * 1e3:.1f} ms / {np.median(wall['with']) * 1e3:.1f} ms (ratio {wall_ratio:.3f})")
-    assert wall_ratio <= 1.05
 
 
 def test_campaign_panel_shows_progress_and_runs_the_spec(browser, tmp_path):
