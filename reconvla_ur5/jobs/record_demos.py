@@ -8,7 +8,9 @@ expert (:mod:`reconvla_ur5.envs.demos`), or an operator on an arm (:mod:`reconvl
 
 On an arm (``--robot ur5``): the cell's ``--config`` (default ``configs/ur5.toml``) gives the
 cameras, the servo stream, the safety layer and ``[teleop]``; ``--episodes`` stops after that
-many saved episodes (default: until the operator quits); ``--resume`` adds to an existing set.
+many saved episodes (default: until the operator quits); ``--resume`` adds to an existing set;
+``--panel`` (``--panel-host/--panel-port/--panel-token`` as ``run``'s) serves the recording
+panel (:mod:`reconvla_ur5.panel.recording`), which feeds the session beside the device.
 Exit codes: 0 done; 2 bad input or nothing to connect to; 3 a robot fault (the open episode is
 dropped, every saved one kept); 128 + N stopped by signal N (likewise).
 """
@@ -24,6 +26,7 @@ from reconvla_ur5.control.config import load_config
 from reconvla_ur5.envs.conditions import condition_names, load_condition
 from reconvla_ur5.envs.demos import ExecutionNoise, record
 from reconvla_ur5.envs.tasks import Task, demonstrated_task_names, load_task, task_names
+from reconvla_ur5.jobs.with_panel import add_panel_arguments, check_panel_arguments
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
@@ -44,6 +47,7 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     arm.add_argument("--teleop", choices=("keyboard", "spacemouse", "freedrive"), default="keyboard",
                      help="keyboard / spacemouse: drive the TCP; freedrive: move the arm by hand (teach mode)")
     arm.add_argument("--resume", action="store_true", help="add episodes to an existing set recorded on an arm")
+    add_panel_arguments(p, runs=False)
     d = ExecutionNoise()
     p.add_argument("--noise-pos-m", type=float, default=d.pos_std_m,
                    help="DART: std of the executed target's position offset at full level (m; 0 = none)")
@@ -88,6 +92,10 @@ def _check_args(args: argparse.Namespace) -> list[Task]:
         noise_of(args)
     except ValueError as e:
         raise ValueError(f"--noise-*/--start-jitter-rad: {e}") from None
+    if args.panel:
+        if args.robot != "ur5":
+            raise ValueError("--panel: the recording panel drives an operator's session (--robot ur5)")
+        check_panel_arguments(args)   # a bad bind is refused before anything connects or binds
     out: Path = args.out
     if args.robot == "ur5":
         return tasks   # the arm's set checks its own folder (teleop.episode_store)
@@ -125,6 +133,7 @@ def main(argv: list[str]) -> int:
 def _record_on_arm(args: argparse.Namespace, tasks: list[Task], command: str) -> int:
     from reconvla_ur5.control.build import open_ur5
     from reconvla_ur5.files import REPO_ROOT
+    from reconvla_ur5.panel.recording import RecordingPanel
     from reconvla_ur5.robot.arm import RobotFault, make_arm
     from reconvla_ur5.teleop.devices import KEY_HELP, KeyboardDevice, SpaceMouseDevice
     from reconvla_ur5.teleop.episode_store import EpisodeStore
@@ -157,7 +166,7 @@ def _record_on_arm(args: argparse.Namespace, tasks: list[Task], command: str) ->
         if session is not None:
             session.interrupt(f"signal {signal.Signals(signum).name}")
 
-    session = None
+    session = panel = None
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         try:
@@ -172,6 +181,15 @@ def _record_on_arm(args: argparse.Namespace, tasks: list[Task], command: str) ->
                                    max_episodes=args.episodes, log=log)
         log(f"record-demos: {cfg.robot.host}, {args.teleop}; {KEY_HELP if args.teleop != 'spacemouse' else ''}")
         log(f"record-demos: {len(store.episodes)} episodes in {args.out}")
+        if args.panel:
+            try:
+                panel = RecordingPanel(session, host=args.panel_host, port=args.panel_port,
+                                       token=args.panel_token).start()
+            except RuntimeError as err:   # the port taken, the page process dead
+                print(f"record-demos: {err}", file=sys.stderr)
+                return 2
+            log(f"record-demos: recording panel {panel.url}" + ("  (controls need the token)"
+                                                                if panel.require_token else ""))
         if "signum" in stopped:
             session.interrupt(f"signal {signal.Signals(stopped['signum']).name}")
         try:
@@ -181,6 +199,8 @@ def _record_on_arm(args: argparse.Namespace, tasks: list[Task], command: str) ->
         else:
             rc = 128 + stopped["signum"] if "signum" in stopped else 0
     finally:
+        if panel is not None:
+            panel.stop()
         if device is not None:
             device.close()
         problem = arm.close()

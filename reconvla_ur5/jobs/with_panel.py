@@ -32,14 +32,19 @@ class RunAborted(RuntimeError):
     """The operator aborted the run on the panel: no further trials."""
 
 
-def add_panel_arguments(parser: argparse.ArgumentParser, *, labels: bool = True) -> None:
+def add_panel_arguments(parser: argparse.ArgumentParser, *, labels: bool = True, runs: bool = True) -> None:
+    """The panel's options; ``runs`` False: only the bind and token (``record-demos``: no run to start)."""
     g = parser.add_argument_group("operator panel")
-    g.add_argument("--panel", action="store_true", help="serve the viser operator panel; episodes start from it")
+    g.add_argument("--panel", action="store_true",
+                   help="serve the viser operator panel; " + ("episodes start from it" if runs else
+                                                              "it drives the recording beside --teleop's device"))
     g.add_argument("--panel-host", default="127.0.0.1",
                    help="panel bind address (default loopback; anything else requires --panel-token)")
     g.add_argument("--panel-port", type=int, default=8080, help="panel port (0: any free port)")
     g.add_argument("--panel-token", help="operator token (>= 8 characters) that controls need, on any bind; "
                                          "required off loopback")
+    if not runs:
+        return
     g.add_argument("--panel-autostart", action="store_true", help="start the run at once instead of waiting for Start")
     if labels:
         g.add_argument("--label-trials", action="store_true",

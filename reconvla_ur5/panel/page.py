@@ -50,7 +50,11 @@ CLOSE_UP = (np.array([0.04, 0.0, 0.0]), np.array([0.06, -0.32, 0.1]))  # look-at
 def run_page(options: p.PageOptions, snapshots, commands) -> None:
     """The page process: serve, report ``_ready`` (with the bound port) or ``_failed``, then
     draw snapshots until the robot process closes its end of the pipe."""
-    page = Page(options, commands)
+    if options.recording:  # record-demos --panel: the same process, pipes and token, another page
+        from reconvla_ur5.panel.recording_page import RecordingPage as kind
+    else:
+        kind = Page
+    page = kind(options, commands)
     try:
         page.start()
     except Exception as err:  # a port in use, a missing asset: the robot process reports it
@@ -192,10 +196,7 @@ class Page:
     def send(self, client, action: str, controls: _ClientControls) -> None:
         """Send an operator action to the robot process if this client may control;
         otherwise refuse it here, visibly (the robot process logs the refusal)."""
-        if not self._may_control(controls):
-            why = "this panel needs the operator token for controls; enter it in Token"
-            self._report(p.REFUSED, {"action": action, "why": why}, client.client_id)
-            client.add_notification(f"Refused: {action}", why, color="red", auto_close_seconds=8.0)
+        if self.refused(client, action, controls):
             return
         if action == p.RESUME and self._snap.loop == LoopStatus.HALTED and self._snap.resume_needs_confirmation:
             self._confirm_resume(client)
@@ -207,6 +208,15 @@ class Page:
             payload = {"trial": (self._snap.trial or {}).get("name"), "success": controls.outcome.value == "success",
                        "note": controls.note.value}
         self._report(action, payload, client.client_id)
+
+    def refused(self, client, action: str, controls) -> bool:
+        """Whether ``action`` is refused here: this client has not entered the token."""
+        if self._may_control(controls):
+            return False
+        why = "this panel needs the operator token for controls; enter it in Token"
+        self._report(p.REFUSED, {"action": action, "why": why}, client.client_id)
+        client.add_notification(f"Refused: {action}", why, color="red", auto_close_seconds=8.0)
+        return True
 
     def _may_control(self, controls: _ClientControls) -> bool:
         return not self.options.require_token or token_matches(controls.token.value, self.options.token)

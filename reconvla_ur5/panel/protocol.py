@@ -18,6 +18,9 @@ from reconvla_ur5.control.operator import Answer, LoopStatus, Request
 HALT, PAUSE, ABORT, RESUME = Request.HALT, Request.PAUSE, Request.ABORT, Answer.RESUME
 START, UNLOCK, LABEL = "start", "unlock", "label"
 ACTIONS = (START, HALT, PAUSE, RESUME, ABORT, UNLOCK, LABEL)
+# A recording session's press (page → robot, ``record-demos --panel``): ``{"event", "label"}``,
+# checked by ``RecordingSession.submit``.
+SESSION = "session"
 # What the page reports about itself (page → robot).
 READY, FAILED, CLIENTS, REFUSED = "_ready", "_failed", "_clients", "_refused"
 # What one Start may run (docs/operator-guide.md): a longer series is a campaign. K's maximum
@@ -60,6 +63,7 @@ class PageOptions:
     run_controls: bool
     title: str
     max_k: int
+    recording: bool = False  # the recording page (panel/recording_page.py) instead of the run's
 
 
 @dataclass(frozen=True)
@@ -110,3 +114,16 @@ class Command:
     client_id: int
     action: str
     payload: dict = field(default_factory=dict)
+
+
+@dataclass
+class RecordingSnapshot:
+    """A recording session as its page shows it (``record-demos --panel``): ``status`` the
+    session's :class:`~reconvla_ur5.teleop.session.SessionStatus` as a dict, ``tasks`` the
+    set's task names in order, ``images`` each camera's latest frame ``{name: (H, W, 3)
+    uint8}`` when it is new, ``replies`` as in :class:`Snapshot`."""
+
+    status: dict
+    tasks: tuple[str, ...]
+    images: dict = field(default_factory=dict)
+    replies: list = field(default_factory=list)
