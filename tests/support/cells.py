@@ -1,5 +1,7 @@
 """A small random compact policy with matching calibration artifacts and a loop configuration
-naming them: the cell the CLI, campaign and report tests run on."""
+naming them: the cell the CLI, campaign and report tests run on; a twin-server cell to record on."""
+
+import contextlib
 
 import numpy as np
 import torch
@@ -54,3 +56,22 @@ def ur5_config(*, host: str = "127.0.0.1", servo: str = "", policy: str = 'kind 
     return (f'[robot]\nkind = "ur5"\nhost = "{host}"\n[servo]\nrate_hz = 125.0\n{servo}{extra}'
             f'[policy]\n{policy}[reliability]\nmode = "cqr"\nk = 3\ncqr = "cqr"\nsmd = "smd"\n'
             f'[loop]\n{loop}{cameras}')
+
+
+@contextlib.contextmanager
+def recording_cell(folder, *, watchdog_hz: float = 2.0):
+    """``(host, config_path, server)``: a twin-server with the gripper's URCap socket on a free
+    127.x address, and the ur5 configuration naming it, with two 64² cameras from video files
+    in ``folder`` — the cell an operator records demonstrations on. ``watchdog_hz``: the
+    controller watchdog's rate (``configs/ur5.toml``'s; 0: off)."""
+    from support.twin_server import free_loopback_host, start_twin_server
+    from support.video import write_video
+
+    for cam in ("scene", "wrist"):
+        write_video(folder / f"{cam}.avi", n_frames=20, size=(64, 64), fps=30.0)
+    host = free_loopback_host()
+    config = folder / "cell.toml"
+    config.write_text(ur5_config(host=host, servo=f"controller_watchdog_hz = {watchdog_hz}\n",
+                                 extra="[teleop]\nmax_speed_m_s = 0.1\nmax_accel_m_s2 = 0.5\n"))
+    with start_twin_server(host, series="cb", extra_args=("--gripper",)) as server:
+        yield host, config, server
