@@ -24,7 +24,7 @@ from reconvla_ur5.panel.server import Panel
 
 MAX_LABEL_CHARS = 200  # an episode's note in summary.json, not a document
 # The page's Start and Stop both toggle the session's "record": each says which it means, so a
-# double click (or a second browser) cannot stop the episode another just started.
+# Start seen while recording (a second browser, the device) is refused instead of stopping it.
 INTENTS = {"start": False, "stop": True}   # intent -> whether the session must be recording
 
 
