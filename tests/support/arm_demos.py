@@ -20,9 +20,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from support.cells import ur5_config
-from support.twin_server import free_loopback_host, start_twin_server
-from support.video import write_video
+from support.cells import recording_cell_files
+from support.twin_server import start_twin_server
 
 TASK = "tissue_box_farther_from_orange_cup"
 HOLD_S = 1.0        # how long a motion key is held
@@ -99,22 +98,10 @@ class ArmDemos:
     lines: list[str]              # both sessions' stderr
 
 
-def arm_cell(folder: Path) -> tuple[str, Path]:
-    """``(host, config)``: a free 127.x address and a ur5 cell's configuration naming it, its
-    two cameras video files in ``folder``. The controller's watchdog at 0.5 Hz, not a cell's 2 Hz:
-    on a test machine shared by other runs the recorder's servo stream can pause for 0.5 s."""
-    for cam in ("scene", "wrist"):
-        write_video(folder / f"{cam}.avi", n_frames=20, size=(64, 64), fps=30.0)
-    host = free_loopback_host()
-    config = folder / "cell.toml"
-    config.write_text(ur5_config(host=host, servo="controller_watchdog_hz = 0.5\n"))
-    return host, config
-
-
 def record_with_a_kill(folder: Path) -> ArmDemos:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    host, config = arm_cell(folder)
+    host, config = recording_cell_files(folder)
     out = folder / "demos"
     with start_twin_server(host, series="cb", extra_args=("--gripper",)):
         first = Recorder.start(host, config, out)

@@ -5,14 +5,15 @@ talking ur_rtde to it, as on an arm); the recorded actions are the motion the ha
 import time
 
 import numpy as np
-from support.arm_demos import Recorder, arm_cell
+from support.arm_demos import Recorder
+from support.cells import recording_cell_files
 from support.twin_server import serve_in_process
 
 from reconvla_ur5.policy.dataset import load_demos
 
 
 def test_freedrive_records_the_hand_guided_motion(tmp_path):
-    host, config = arm_cell(tmp_path)
+    host, config = recording_cell_files(tmp_path)
     out = tmp_path / "demos"
     with serve_in_process(host) as twin:
         start_y = twin.receive.getActualTCPPose()[1]
