@@ -19,6 +19,7 @@ which must not happen beside the servo thread. :meth:`close` waits for every sav
 
 from __future__ import annotations
 
+import ctypes
 import json
 import multiprocessing
 import os
@@ -41,6 +42,7 @@ SOURCE = "arm"   # summary["source"]: recorded on an arm (or the twin-server), n
 # encoder thread, and the worker niced (_prepare_worker), so the stream keeps its core.
 ENCODER_THREADS = 1
 WORKER_NICE = 10
+PR_SET_PDEATHSIG = 1   # <linux/prctl.h>
 
 
 class EpisodeStore:
@@ -177,9 +179,13 @@ class EpisodeStore:
 
 def _prepare_worker() -> None:
     """The worker ignores SIGINT — Ctrl-C in a terminal signals the whole process group, and the
-    session ends through its own handler, waiting for the saves — runs below the recorder's
-    priority and imports the writer."""
+    session ends through its own handler, waiting for the saves — ends with the recorder, runs
+    below its priority and imports the writer."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # A recorder killed outright (SIGKILL, a crash) cannot shut the pool down: the kernel then
+    # sends this worker SIGTERM (Linux's PR_SET_PDEATHSIG), so it does not linger holding the
+    # set; a commit it was in is rolled back by the next open.
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     os.nice(WORKER_NICE)
     import lerobot.datasets.lerobot_dataset  # noqa: F401
 

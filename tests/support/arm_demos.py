@@ -92,6 +92,8 @@ class Recorder:
 class ArmDemos:
     root: Path                    # the set after both sessions
     killed_rc: int                # the first session's exit status (-SIGKILL)
+    children: list[int]           # its child processes when it was killed (the save worker among them)
+    lingering: list[int]          # those still running 10 s after the kill
     after_kill: int               # episodes readable right after the kill
     staging_after_kill: bool      # an unfinished copy beside the set (the open episode is not in it)
     resumed_rc: int
@@ -112,8 +114,10 @@ def record_with_a_kill(folder: Path) -> ArmDemos:
             first.keys("\n")
             first.wait_for("recording")
             first.hold("a", 0.5)
+            children = _children(first.process.pid)   # its save worker (and multiprocessing's tracker)
             first.process.send_signal(signal.SIGKILL)
             killed_rc = first.process.wait(timeout=30)
+            lingering = _still_running(children, timeout_s=10.0)
         finally:
             if first.process.poll() is None:
                 first.process.kill()
@@ -128,4 +132,27 @@ def record_with_a_kill(folder: Path) -> ArmDemos:
         second.episode("a")
         second.wait_for("saving episode of")
         resumed_rc = second.finish()
-    return ArmDemos(out, killed_rc, after_kill, staging, resumed_rc, first.lines + second.lines)
+    return ArmDemos(out, killed_rc, children, lingering, after_kill, staging, resumed_rc, first.lines + second.lines)
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:   # ended meanwhile
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _still_running(pids: list[int], timeout_s: float) -> list[int]:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        alive = [p for p in pids if Path(f"/proc/{p}").exists()
+                 and Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
+        if not alive or time.monotonic() > deadline:
+            return alive
+        time.sleep(0.1)

@@ -25,6 +25,7 @@ TINY = ["--steps", "6", "--batch-size", "8", "--width", "32", "--expert-layers",
 def test_a_killed_recorder_keeps_every_saved_episode(arm_demos):
     assert arm_demos.killed_rc == -signal.SIGKILL
     assert arm_demos.after_kill == 1                      # the saved one, readable; the open one gone
+    assert arm_demos.children and arm_demos.lingering == []   # its save worker ended with it
     assert arm_demos.resumed_rc == 0, "\n".join(arm_demos.lines[-20:])
     summary = json.loads((arm_demos.root / "summary.json").read_text())
     assert [e["dataset_episode_index"] for e in summary["episodes"]] == [0, 1, 2, 3]
