@@ -5,7 +5,7 @@ written into the program's stdin (the keyboard device reads a pipe as it reads a
 :func:`record_with_a_kill` makes the shared set of the tests: a first session saves one
 episode and is killed (SIGKILL) in the middle of the next; a second session resumes the set
 and saves three more (four: the fewest a CQR calibration splits into fit, early-stopping, calibration
-and test episodes). What each step left is returned, for the tests to check.
+and test episodes), then gets SIGINT with a fifth one open. What each step left is returned, for the tests to check.
 """
 
 from __future__ import annotations
@@ -96,7 +96,7 @@ class ArmDemos:
     lingering: list[int]          # those still running 10 s after the kill
     after_kill: int               # episodes readable right after the kill
     staging_after_kill: bool      # an unfinished copy beside the set (the open episode is not in it)
-    resumed_rc: int
+    resumed_rc: int               # the second session's exit status (SIGINT: 130)
     lines: list[str]              # both sessions' stderr
 
 
@@ -130,8 +130,12 @@ def record_with_a_kill(folder: Path) -> ArmDemos:
         second.episode("s")
         second.wait_for("saved episode 2")
         second.episode("a")
-        second.wait_for("saving episode of")
-        resumed_rc = second.finish()
+        second.wait_for("saved episode 3")
+        second.keys("\n")                     # a fifth episode, open when Ctrl-C comes
+        second.wait_for("recording")
+        second.hold("w", 0.3)
+        second.process.send_signal(signal.SIGINT)
+        resumed_rc = second.process.wait(timeout=120)
     return ArmDemos(out, killed_rc, children, lingering, after_kill, staging, resumed_rc, first.lines + second.lines)
 
 

@@ -22,11 +22,12 @@ TINY = ["--steps", "6", "--batch-size", "8", "--width", "32", "--expert-layers",
         "--holdout", "0.5", "--val-every", "3", "--eval-frames", "4", "--eval-k", "2", "--warmup-steps", "2"]
 
 
-def test_a_killed_recorder_keeps_every_saved_episode(arm_demos):
+def test_a_killed_or_interrupted_recorder_keeps_every_saved_episode(arm_demos):
     assert arm_demos.killed_rc == -signal.SIGKILL
     assert arm_demos.after_kill == 1                      # the saved one, readable; the open one gone
     assert arm_demos.children and arm_demos.lingering == []   # its save worker ended with it
-    assert arm_demos.resumed_rc == 0, "\n".join(arm_demos.lines[-20:])
+    assert arm_demos.resumed_rc == 128 + signal.SIGINT, "\n".join(arm_demos.lines[-20:])
+    assert any("episode dropped" in line and "SIGINT" in line for line in arm_demos.lines)
     summary = json.loads((arm_demos.root / "summary.json").read_text())
     assert [e["dataset_episode_index"] for e in summary["episodes"]] == [0, 1, 2, 3]
     assert {e["mode"] for e in summary["episodes"]} == {"teleop:keyboard"}
