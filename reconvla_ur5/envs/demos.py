@@ -48,12 +48,9 @@ from reconvla_ur5.envs.expert import ScriptedExpert
 from reconvla_ur5.envs.task_env import TaskEnv
 from reconvla_ur5.envs.tasks import Task, rng_for
 from reconvla_ur5.files import write_json_atomic
-from reconvla_ur5.policy.dataset import demo_features, scheduling_kept
+from reconvla_ur5.policy.dataset import FPS, ROBOT_TYPE, demo_features, scheduling_kept
 from reconvla_ur5.robot.arm import RobotFault
 from reconvla_ur5.twin.constants import HOME_Q_RAD
-
-FPS = 10
-ROBOT_TYPE = "ur5"
 
 
 @dataclass(frozen=True)

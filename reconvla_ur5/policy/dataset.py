@@ -33,6 +33,9 @@ IMAGE_KEY = "observation.images.{camera}"
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 TIMESTAMP_TOLERANCE_S = 1e-4  # LeRobotDataset's default tolerance_s
+# Every demonstration set, the twin's expert's and an arm's: one frame per 10 Hz decision.
+FPS = 10
+ROBOT_TYPE = "ur5"
 
 
 @contextmanager

@@ -32,10 +32,8 @@ from pathlib import Path
 
 from reconvla_ur5.conventions import CAMERAS
 from reconvla_ur5.files import write_json_atomic
-from reconvla_ur5.policy.dataset import demo_features, scheduling_kept
+from reconvla_ur5.policy.dataset import FPS, ROBOT_TYPE, demo_features, scheduling_kept
 
-FPS = 10
-ROBOT_TYPE = "ur5"
 SUMMARY = "summary.json"
 SOURCE = "arm"   # summary["source"]: recorded on an arm (or the twin-server), not by the twin's expert
 # The save shares the recording computer with the servo stream and ur_rtde's threads: one

@@ -198,9 +198,15 @@ class RecordingSession:
                 self._task_index = (self._task_index + 1) % len(self.tasks)
                 self._say(f"task: {self.task.name} — {self.task.instruction!r}")
         elif event == ev.DISCARD:
-            self._drop("discarded by the operator") if self._recording else self._say("no episode to discard")
+            if self._recording:
+                self._drop("discarded by the operator")
+            else:
+                self._say("no episode to discard")
         elif event == ev.RECORD:
-            self._save() if self._recording else self._start()
+            if self._recording:
+                self._save()
+            else:
+                self._start()
         elif event == ev.QUIT:
             self._stop_reason = "quit by the operator"
 
