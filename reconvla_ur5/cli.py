@@ -18,6 +18,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record-demos": ("reconvla_ur5.jobs.record_demos:main",
                      "record scripted-expert demonstrations on the twin"),
     "train-policy": ("reconvla_ur5.jobs.train_policy:main", "train the compact sim policy"),
+    "export-policy": ("reconvla_ur5.jobs.export_policy:main",
+                      "write a compact checkpoint's ONNX graphs (train-policy does it itself)"),
     "evaluate-policy": ("reconvla_ur5.jobs.evaluate_policy:main",
                         "closed-loop success of policy checkpoints on the twin; keep the best"),
     "serve-policy": ("reconvla_ur5.jobs.serve_policy:main",

@@ -63,8 +63,10 @@ def _trial_runner_class():
             from reconvla_ur5.policy.compact import FAST_ENV
 
             # The compact policy's traced graphs hung an actor that Ray restarted after a crash
-            # (tests/campaign/test_ray_backend.py); the eager modules give bit-identical trials.
-            os.environ[FAST_ENV] = "0"
+            # (tests/campaign/test_ray_backend.py): no tracing here. A checkpoint's ONNX graphs
+            # serve as in a local worker; without them the eager modules give the traced graphs'
+            # results bit for bit, so the trials are the local ones either way.
+            os.environ[FAST_ENV] = "onnx"
             self._args = (spec, provenance, files, root)
 
         def check(self) -> int:

@@ -17,9 +17,10 @@ Shape (π0 in miniature):
   is batched over K, with the noise drawn from the caller's ``torch.Generator``.
 - **Training target** (π0): ``x_t = t·ε + (1−t)·a``, ``u_t = ε − a``, MSE on ``v_t − u_t``.
 
-Sampling runs this maths through traced, frozen graphs of the same operations (see "Inference
-without per-operation overhead" below; ``fast=False`` or ``RECONVLA_COMPACT_FAST=0``: the
-eager modules).
+Sampling runs this maths through a loaded checkpoint's exported ONNX graphs in ONNX Runtime
+(``policy.compact_onnx``) or, without them, through traced, frozen graphs of the same operations
+(see "Inference without per-operation overhead" below; ``fast=False`` or
+``RECONVLA_COMPACT_FAST=0``: the eager modules).
 
 States and actions are normalised with mean/std stored in the checkpoint; ``sample`` returns
 unnormalised actions in the project's convention (``reconvla_ur5.conventions``), the grip snapped to open (0) / closed (1)
@@ -405,11 +406,18 @@ class CompactFlowModel(nn.Module):
 #   eager attention converts the boolean mask in each of its 30 calls);
 # - Python: each graph runs in TorchScript's interpreter, one call per sample.
 #
+# The same two modules, exported to ONNX (``policy.compact_onnx``), are what a loaded
+# checkpoint with an export samples through: ONNX Runtime's kernels take ~0.85× the traced
+# graphs' time, within 1e-5 of them. The traced graphs serve everything else: a checkpoint
+# without an export, weights changed since loading (training), copies.
+#
 # Training (``flow_loss``, gradients) and ``CompactFlowModel.denoise`` stay eager: they are
 # the reference. The graphs are dropped and rebuilt when a weight changes (in-place updates,
 # ``load_state_dict`` included, bump a tensor's version) and are not used while a forward
 # hook is registered on the model, since a graph would not call it.
-# ``RECONVLA_COMPACT_FAST=0`` or ``CompactFlowPolicy(..., fast=False)`` turns them off.
+# ``RECONVLA_COMPACT_FAST=0`` or ``CompactFlowPolicy(..., fast=False)`` turns them off;
+# ``RECONVLA_COMPACT_FAST=onnx`` keeps a checkpoint's exported ONNX graphs but never traces
+# (``traced = False``: without an export, the eager modules).
 
 FAST_ENV = "RECONVLA_COMPACT_FAST"
 _MAX_DENOISE_GRAPHS = 8  # one per K; a caller uses a handful (1, 10, 40)
@@ -419,9 +427,13 @@ class GraphBuildError(RuntimeError):
     """Tracing or freezing an inference graph failed; the policy then samples eagerly."""
 
 
-def fast_default() -> bool:
-    """The fast inference path is on unless ``RECONVLA_COMPACT_FAST`` is 0 / false / no / off."""
-    return os.environ.get(FAST_ENV, "1").strip().lower() not in ("0", "false", "no", "off")
+def fast_default() -> tuple[bool, bool]:
+    """``(fast, traced)`` from ``RECONVLA_COMPACT_FAST``: both on unless it is 0 / false / no /
+    off (both off) or ``onnx`` (traced off)."""
+    value = os.environ.get(FAST_ENV, "1").strip().lower()
+    if value in ("0", "false", "no", "off"):
+        return False, False
+    return True, value != "onnx"
 
 
 class _PrefixGraph(nn.Module):
@@ -443,20 +455,21 @@ class _PrefixGraph(nn.Module):
 
 
 class _EulerLoop(nn.Module):
-    """``CompactFlowModel.denoise`` for ``k`` candidates sharing one batch-1 prefix, unrolled.
+    """``CompactFlowModel.denoise`` for K noises sharing one batch-1 prefix, unrolled.
 
     Made from a copy of the model's modules, doing each step's operations as ``expert`` does
     them (the same products on the same operands, so the same float32 results), on the
-    ``(k·H, width)`` rows of all candidates; only the schedule's time embeddings are computed
-    here, once. ``forward(noise, prefix)`` takes the noise ``(k, H, A)`` and the batch-1 prefix
+    ``(K·H, width)`` rows of all candidates; only the schedule's time embeddings are computed
+    here, once. ``forward(noise, prefix)`` takes the noise ``(K, H, A)`` and the batch-1 prefix
     as ``_PrefixGraph`` gives it, and returns the actions, ``z_a`` and the last velocity as
-    ``denoise`` does. All sizes are constants: the trace holds no shape arithmetic.
+    ``denoise`` does. K is read from the noise, so one export serves every K
+    (``policy.compact_onnx``); a trace is still made per K.
     """
 
-    def __init__(self, model: CompactFlowModel, k: int):
+    def __init__(self, model: CompactFlowModel):
         super().__init__()
         cfg = model.config
-        self.k, self.chunk, self.width, self.heads = k, cfg.chunk_size, cfg.width, cfg.heads
+        self.chunk, self.width, self.heads = cfg.chunk_size, cfg.width, cfg.heads
         self.steps, self.dt = cfg.num_steps, -1.0 / cfg.num_steps
         for name in ("action_in_proj", "action_time_mlp_in", "action_time_mlp_out", "layers",
                      "final_norm", "action_out_proj"):
@@ -465,34 +478,34 @@ class _EulerLoop(nn.Module):
             # t = 1, 1 - 1/N, ..., as denoise makes them (float32), embedded once.
             t = torch.tensor([1.0 + step * self.dt for step in range(self.steps)])
             self.register_buffer("time_emb", time_embedding(t, cfg.width))  # (N, width)
-            # (k·H, width): the rows of all candidates
-            self.register_buffer("action_pos", model.action_pos.detach().repeat(k, 1))
+            self.register_buffer("action_pos", model.action_pos.detach().clone())  # (H, width)
 
     def forward(self, noise: torch.Tensor, prefix: tuple[torch.Tensor, ...]
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        k, h, w, heads = self.k, self.chunk, self.width, self.heads
-        m, hd = k * h, w // heads
+        h, w, heads = self.chunk, self.width, self.heads
+        hd, a_dim = w // heads, noise.shape[-1]
         kv, mask = prefix[:-1], prefix[-1]
         x = z = v = noise
         for step in range(self.steps):
-            temb = self.time_emb[step:step + 1].expand(m, -1)
-            hid = torch.cat([self.action_in_proj(x.view(m, -1)), temb], -1)
-            hid = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(hid))) + self.action_pos
+            a = self.action_in_proj(x.reshape(-1, a_dim))  # (K·H, width)
+            hid = torch.cat([a, self.time_emb[step:step + 1].expand(a.shape[0], -1)], -1)
+            hid = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(hid)))
+            hid = (hid.view(-1, h, w) + self.action_pos).view(-1, w)
             for i, layer in enumerate(self.layers):
                 y = layer.norm_self(hid)
-                q = layer.self_attn.q(y).view(k, h, heads, hd).transpose(1, 2)
-                key, val = layer.self_attn.kv(y).view(k, h, 2, heads, hd).permute(2, 0, 3, 1, 4)
-                y = F.scaled_dot_product_attention(q, key, val).transpose(1, 2).reshape(m, w)
+                q = layer.self_attn.q(y).view(-1, h, heads, hd).transpose(1, 2)
+                key, val = layer.self_attn.kv(y).view(-1, h, 2, heads, hd).permute(2, 0, 3, 1, 4)
+                y = F.scaled_dot_product_attention(q, key, val).transpose(1, 2).reshape(-1, w)
                 hid = hid + layer.self_attn.out(y)
-                # All k·H action tokens attend to the one shared prefix: a batch-1 attention.
-                q = layer.cross_attn.q(layer.norm_cross(hid)).view(1, m, heads, hd).transpose(1, 2)
+                # All K·H action tokens attend to the one shared prefix: a batch-1 attention.
+                q = layer.cross_attn.q(layer.norm_cross(hid)).view(1, -1, heads, hd).transpose(1, 2)
                 y = F.scaled_dot_product_attention(q, kv[2 * i], kv[2 * i + 1], attn_mask=mask)
-                hid = hid + layer.cross_attn.out(y.transpose(1, 2).reshape(m, w))
+                hid = hid + layer.cross_attn.out(y.transpose(1, 2).reshape(-1, w))
                 hid = hid + layer.mlp(layer.norm_mlp(hid))
             z = self.final_norm(hid)
-            v = self.action_out_proj(z).view(k, h, -1)
+            v = self.action_out_proj(z).view(-1, h, a_dim)
             x = x + self.dt * v
-        return x, z.view(k, h, w), v
+        return x, z.view(-1, h, w), v
 
 
 def _copy(module: nn.Module) -> nn.Module:
@@ -576,7 +589,7 @@ class InferenceGraphs:
             if graph is None:
                 if len(self._denoise) >= _MAX_DENOISE_GRAPHS:
                     self._denoise.pop(next(iter(self._denoise)))  # the oldest K
-                graph = self._build(lambda: _EulerLoop(model, k), (noise, prefix))
+                graph = self._build(lambda: _EulerLoop(model), (noise, prefix))
                 self._denoise[k] = graph
         return DenoiseResult(*_run(graph, noise, prefix))
 
@@ -614,16 +627,19 @@ class CompactFlowPolicy:
 
     ``CompactFlowPolicy(config)`` builds random weights (identity normalisation);
     ``CompactFlowPolicy.from_checkpoint(folder)`` loads ``config.json`` + ``model.safetensors``.
-    ``fast``: sample through traced graphs of the same operations (see "Inference without
-    per-operation overhead" above); None means on unless ``RECONVLA_COMPACT_FAST=0``. The
-    attribute may be switched at any time.
+    ``fast``: sample through the checkpoint's exported ONNX graphs (``policy.compact_onnx``:
+    ``onnx``, set by ``from_checkpoint`` when the folder has them for its weights), otherwise
+    through traced graphs of the same operations (see "Inference without per-operation overhead"
+    above); None means on unless ``RECONVLA_COMPACT_FAST=0``. The attributes may be switched at
+    any time (``onnx = None``: the traced graphs).
     """
 
     def __init__(self, config: CompactFlowConfig | None = None,
                  normalizer: Normalizer | None = None, num_threads: int | None = 1,
                  fast: bool | None = None):
         self.config = config or CompactFlowConfig()
-        self.fast = fast_default() if fast is None else bool(fast)
+        default_fast, self.traced = fast_default()
+        self.fast = default_fast if fast is None else bool(fast)
         self.graphs = InferenceGraphs()
         # Torch threads while sampling (restored after): this model is too small to gain from
         # more, and 2 threads on a loaded 2-core host made K=10 sampling ~12x slower
@@ -634,6 +650,15 @@ class CompactFlowPolicy:
         self.chunk_size, self.cameras = self.config.chunk_size, tuple(self.config.cameras)
         self.latent_dim = self.config.width
         self._word_cache: dict[str, torch.Tensor] = {}
+        # ONNX Runtime sessions of a loaded checkpoint's exported graphs (policy.compact_onnx),
+        # used while the weights are the ones loaded (``_onnx_key``); else the traced graphs.
+        self.onnx = None
+        self._onnx_key: list | None = None
+
+    def __getstate__(self):
+        # A copy's weights are other tensors, which the sessions do not follow: it samples
+        # through traced graphs of its own (built on first use, like any copy's).
+        return {**self.__dict__, "onnx": None, "_onnx_key": None}
 
     # Policy protocol ------------------------------------------------------
 
@@ -674,7 +699,18 @@ class CompactFlowPolicy:
             inputs = self.observation_tensors(observation)
             noise = noise.float()
             result = None
-            if self.fast and noise.device.type == "cpu" and self.graphs.prepare(self.model):
+            if (self.fast and self.onnx is not None and noise.device.type == "cpu"
+                    and InferenceGraphs._state_key(self.model) == self._onnx_key):
+                images, words, state = inputs
+                t_in = time.perf_counter()
+                prefix_s, *outputs = self.onnx.run(
+                    tuple(images[c].numpy() for c in self.config.cameras), words.numpy(),
+                    state.numpy(), np.ascontiguousarray(noise.numpy()))
+                t1 = t_in + prefix_s
+                result = DenoiseResult(*map(torch.from_numpy, outputs))
+                actions = self.unnormalize_actions(result.actions)
+            elif (self.fast and self.traced and noise.device.type == "cpu"
+                  and self.graphs.prepare(self.model)):
                 try:
                     images, words, state = inputs
                     with torch.inference_mode():
@@ -745,7 +781,8 @@ class CompactFlowPolicy:
     # Checkpoints --------------------------------------------------------
 
     def save(self, folder: str | Path, extra: dict | None = None) -> None:
-        """Write ``config.json`` and ``model.safetensors`` (each to a temp name, then renamed)."""
+        """Write ``config.json`` and ``model.safetensors`` (each to a temp name, then renamed),
+        removing the ONNX graphs of earlier weights in ``folder``."""
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         tensors = {k: v.detach().contiguous() for k, v in self.model.state_dict().items()}
@@ -756,6 +793,10 @@ class CompactFlowPolicy:
         config = {"format": CHECKPOINT_FORMAT, "model": self.config.to_json(), **(extra or {})}
         tmp_config = folder / (CONFIG_FILE + ".tmp")
         tmp_config.write_text(json.dumps(config, indent=2) + "\n")
+        from reconvla_ur5.policy.compact_onnx import EXPORT_FILES
+
+        for name in EXPORT_FILES:  # graphs of the weights being replaced (re-export: compact_onnx.export)
+            (folder / name).unlink(missing_ok=True)
         os.replace(tmp_weights, folder / WEIGHTS_FILE)
         os.replace(tmp_config, folder / CONFIG_FILE)
 
@@ -826,6 +867,11 @@ class CompactFlowPolicy:
         if result.missing_keys or result.unexpected_keys:
             raise ValueError(f"{weights_path}: does not match {cfg_path} — missing "
                              f"{result.missing_keys[:5]}, unexpected {result.unexpected_keys[:5]}")
+        if policy.fast:
+            from reconvla_ur5.policy.compact_onnx import OnnxSampler
+
+            policy.onnx = OnnxSampler.open(folder)
+            policy._onnx_key = InferenceGraphs._state_key(policy.model)
         return policy
 
 

@@ -23,6 +23,7 @@ import torch
 from tqdm import tqdm
 
 from reconvla_ur5.files import atomic_folder, write_json_atomic
+from reconvla_ur5.policy import compact_onnx
 from reconvla_ur5.policy.compact import (
     CompactFlowConfig,
     CompactFlowPolicy,
@@ -330,11 +331,16 @@ def train(args: TrainSettings) -> dict:
             "held_out_loss_initial": val[0][1], "held_out_loss_final": val[-1][1],
         }
 
+    def save_with_graphs(folder: Path, summary: dict) -> None:
+        # The ONNX graphs the loop samples through (policy.compact_onnx), checked against the model.
+        policy.save(folder, extra={"training": summary})
+        compact_onnx.export(policy, folder)
+
     def write_checkpoint(folder: Path, step: int, losses: list[float], val: list, train_s: float) -> dict:
         summary = run_summary(step, losses, val, train_s)
         trained = {k: v.clone() for k, v in model.state_dict().items()}
         model.load_state_dict(saved_weights())
-        policy.save(folder, extra={"training": summary})
+        save_with_graphs(folder, summary)
         model.load_state_dict(trained)
         return summary
 
@@ -386,6 +392,6 @@ def train(args: TrainSettings) -> dict:
     write_json_atomic(args.out / "train_log.json", {**summary, "loss": losses, "held_out_loss": val})
     write_json_atomic(args.out / "eval.json", evaluation)
     plot_loss(args.out / "loss.png", losses, val)
-    policy.save(args.out, extra={"training": summary})
+    save_with_graphs(args.out, summary)
     shutil.rmtree(resume_dir, ignore_errors=True)  # the run is complete
     return {**summary, "eval": evaluation}

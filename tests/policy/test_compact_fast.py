@@ -12,47 +12,21 @@ import pickle
 import numpy as np
 import pytest
 import torch
+from support.compact_inputs import SMALL, observation
 
 from reconvla_ur5.files import REPO_ROOT
-from reconvla_ur5.policy.compact import (FAST_ENV, CompactFlowConfig, CompactFlowPolicy,
-                                         InferenceGraphs)
+from reconvla_ur5.policy.compact import FAST_ENV, CompactFlowPolicy, InferenceGraphs
 from reconvla_ur5.policy.protocol import Observation
 
 CHECKPOINT = REPO_ROOT / "checkpoints" / "sim"
 TOL = 1e-5
-# Another shape than the shipped one (and 3 Euler steps: quicker to trace).
-SMALL = CompactFlowConfig(image_size=32, conv_channels=(8, 16, 16), width=32, expert_layers=2,
-                          heads=4, vocab_buckets=64, max_words=8, num_steps=3)
-
-
-def scene_frame(seed: int, size: int = 128) -> np.ndarray:
-    """A twin-like frame: a smooth floor and wall, a few flat-coloured boxes, a little noise."""
-    rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:size, 0:size] / size
-    img = np.stack([90 + 60 * yy, 80 + 50 * yy + 20 * xx, 70 + 40 * xx], -1)
-    for _ in range(4):
-        y, x = rng.integers(0, size - 24, 2)
-        h, w = rng.integers(8, 24, 2)
-        img[y:y + h, x:x + w] = rng.integers(0, 256, 3)
-    img += rng.normal(0, 3, img.shape)
-    return np.clip(img, 0, 255).astype(np.uint8)
-
-
-def observation(seed=0, noise_frames=False, **overrides):
-    rng = np.random.default_rng(seed)
-    frames = ({c: rng.integers(0, 256, (128, 128, 3), dtype=np.uint8) for c in ("scene", "wrist")}
-              if noise_frames else {c: scene_frame(seed + i) for i, c in enumerate(("scene", "wrist"))})
-    fields = dict(images=frames, state=np.array([0.45, 0.02, 0.28, 0.0, 1.0, 0.0, 0.0, 0.0]),
-                  instruction="Move the red container near the blue bin")
-    fields.update(overrides)
-    return Observation(**fields)
-
-
 @pytest.fixture(scope="module")
 def pair():
-    """The shipped checkpoint twice: the fast path and the eager modules."""
-    return (CompactFlowPolicy.from_checkpoint(CHECKPOINT, fast=True),
-            CompactFlowPolicy.from_checkpoint(CHECKPOINT, fast=False))
+    """The shipped checkpoint twice: the traced graphs (its ONNX sessions set aside; they are
+    tests/policy/test_compact_onnx.py's) and the eager modules."""
+    fast = CompactFlowPolicy.from_checkpoint(CHECKPOINT, fast=True)
+    fast.onnx = None
+    return fast, CompactFlowPolicy.from_checkpoint(CHECKPOINT, fast=False)
 
 
 def assert_close(a, b, tol=TOL):
@@ -250,17 +224,30 @@ def test_a_failed_trace_falls_back_to_eager_with_a_warning(monkeypatch):
     pol.sample(obs, 3, torch.Generator().manual_seed(0))  # stays eager, no second attempt
 
 
-def test_a_loaded_run_policy_is_warmed_up_for_its_k():
+def test_a_loaded_run_policy_is_warmed_up_for_its_k(tmp_path):
     """A UR5 cell's decision watchdog is 1 s; tracing takes up to ~1.3 s on a loaded machine, so
-    `load_policy` builds the configured K's graphs before the first decision."""
+    `load_policy` builds the configured K's graphs before the first decision. The shipped
+    checkpoint has ONNX graphs and traces nothing; a copy without them is traced at load."""
+    import dataclasses
+    import shutil
+
     from reconvla_ur5.control.build import load_policy
     from reconvla_ur5.control.config import load_config
+    from reconvla_ur5.policy.compact import CONFIG_FILE, WEIGHTS_FILE
 
     cfg = load_config()
-    policy = load_policy(cfg)
-    built = policy.graphs.builds
-    assert built >= 2 and cfg.reliability.k in policy.graphs._denoise  # the prefix and the K loop
-    obs = Observation({c: np.full((96, 128, 3), 90, np.uint8) for c in policy.config.cameras},
+    bare = tmp_path / "sim"
+    bare.mkdir()
+    for name in (CONFIG_FILE, WEIGHTS_FILE):
+        shutil.copy(CHECKPOINT / name, bare / name)
+    obs = Observation({c: np.full((96, 128, 3), 90, np.uint8) for c in ("scene", "wrist")},
                       np.array([0.4, 0.1, 0.3, 0.0, 1.0, 0.0, 0.0, 0.0]), "put the wipes near the red cup", 0.0)
-    policy.sample(obs, cfg.reliability.k, torch.Generator().manual_seed(1))
-    assert policy.graphs.builds == built  # the first real decision traced nothing
+    shipped = load_policy(cfg)
+    traced = load_policy(dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, checkpoint=bare)))
+    assert shipped.onnx is not None and shipped.graphs.builds == 0
+    assert traced.onnx is None
+    built = traced.graphs.builds
+    assert built >= 2 and cfg.reliability.k in traced.graphs._denoise  # the prefix and the K loop
+    for policy in (shipped, traced):
+        policy.sample(obs, cfg.reliability.k, torch.Generator().manual_seed(1))
+    assert traced.graphs.builds == built and shipped.graphs.builds == 0  # the first decision traced nothing
