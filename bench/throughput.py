@@ -1,19 +1,23 @@
-"""Throughput of a demo step's parts, each section timed side by side in one run.
+"""Throughput of the loop and its parts, each section timed side by side in one run (issue #18).
 
 One function per measured section (``--sections``, comma-separated, in the order given):
 
 - ``policy``: the compact sim policy (``checkpoints/sim``) drawing K = 1 / 10 / 40 candidates
-  from one twin observation, its eager modules (``CompactFlowPolicy(fast=False)``, the code as
-  it was before the traced path) against its traced graphs (``fast=True``, the default). The
-  two are called alternately on the same seed, the order swapped every round (AB BA AB ...),
-  all K interleaved within a round, so machine load hits both alike; medians of wall and of
-  thread CPU time, their ratios, the policy's own prefix / denoise split, and the largest
-  difference between the two outputs over every timed pair.
-- ``startup``: launch → policy loaded → first and second K = 10 sample, in fresh
-  ``python -c`` processes, eager and fast alternated.
-- ``ort`` (only when asked for; needs ``onnxruntime`` and ``onnx``, which the project does not
-  depend on): the Euler loop exported to ONNX and run by ONNX Runtime on one thread, against
-  the eager ``denoise`` and the traced graph, to see what such a dependency would buy.
+  from one twin observation through its three paths: the eager modules
+  (``CompactFlowPolicy(fast=False)``, the code as it was before issue #18), the traced graphs
+  (``fast=True`` with the ONNX sessions set aside) and the checkpoint's ONNX graphs in ONNX
+  Runtime (the default). They are called in turn on the same seed, the order rotated every
+  round, all K interleaved within a round, so machine load hits them alike; medians of wall
+  and of thread CPU time, their ratios to eager, the prefix / denoise split, and the largest
+  difference from eager over every timed call.
+- ``loop``: one seeded episode of ``reconvla-ur5 run`` (the default cell: twin, shipped policy,
+  cqr, K = 10) in the baseline revision's tree (``--baseline-rev``, a temporary ``git
+  worktree``) and in this working tree, alternated; the whole loop's wall time (the steps'
+  ``timings_ms.step`` summed) and its parts.
+- ``twin``: ``bench/throughput_twin.py``'s workers, the twin's controller per physics step and
+  the lock-step servoL stream against bare ``mj_step`` on the same scene, baseline and new.
+- ``startup``: ``bench/startup.py``'s measure, launch → first step of ``reconvla-ur5 run``, in
+  both trees.
 
     .venv/bin/python bench/throughput.py                  # print the figures
     .venv/bin/python bench/throughput.py --write          # and write docs/bench-throughput.md
@@ -24,7 +28,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import io
+import glob
 import json
 import os
 import platform
@@ -39,6 +43,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))  # throughput_twin.py and startup.py, sections of this run
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -50,7 +55,11 @@ from reconvla_ur5.policy.protocol import Observation  # noqa: E402
 CHECKPOINT = REPO / "checkpoints" / "sim"
 DOC = REPO / "docs" / "bench-throughput.md"
 KS = (1, 10, 40)
-AIM_K, AIM_RATIO = 10, 0.6  # the issue: K = 10 compact sampling at most 0.6x the eager call
+BASELINE_REV = "135ecbf"  # the code when issue #18 was filed ("today's code")
+# The issue's aims: (section, what, how the ratio must compare, bound)
+AIM_K, AIM_RATIO = 10, 0.6  # K = 10 compact sampling at most 0.6x the eager call
+AIM_LOOP, AIM_SERVO, AIM_STARTUP = 0.4, 0.6, 0.6
+PATHS = ("eager", "traced", "onnx")
 
 
 @dataclass
@@ -91,17 +100,24 @@ def twin_observation() -> tuple[Observation, str]:
 # ── policy: eager vs traced sampling ─────────────────────────────────────
 
 
+def policy_paths(checkpoint: Path) -> dict[str, CompactFlowPolicy]:
+    traced = CompactFlowPolicy.from_checkpoint(checkpoint, fast=True)
+    onnx = CompactFlowPolicy.from_checkpoint(checkpoint, fast=True)
+    if onnx.onnx is None:
+        raise SystemExit(f"{checkpoint}: no ONNX graphs for its weights (reconvla-ur5 export-policy)")
+    traced.onnx = None
+    return {"eager": CompactFlowPolicy.from_checkpoint(checkpoint, fast=False), "traced": traced, "onnx": onnx}
+
+
 def section_policy(args) -> Section:
     obs, obs_note = twin_observation()
-    policies = {"eager": CompactFlowPolicy.from_checkpoint(args.checkpoint, fast=False),
-                "fast": CompactFlowPolicy.from_checkpoint(args.checkpoint, fast=True)}
-    wall = {(n, k): [] for n in policies for k in args.ks}
-    cpu = {(n, k): [] for n in policies for k in args.ks}
-    split = {(n, k): [] for n in policies for k in args.ks}
-    diff = {k: [0.0, 0.0] for k in args.ks}  # max |Δ| actions, latents over all timed pairs
+    policies = policy_paths(args.checkpoint)
+    keys = [(n, k) for n in policies for k in args.ks]
+    wall, cpu, split = ({key: [] for key in keys} for _ in range(3))
+    diff = {key: [0.0, 0.0] for key in keys}  # max |Δ| from eager: actions, latents
     first_ms = {}
     for rnd in range(args.warmup + args.rounds):
-        order = list(policies) if rnd % 2 == 0 else list(reversed(policies))
+        order = list(PATHS[rnd % 3:] + PATHS[:rnd % 3])
         for k in args.ks:
             out = {}
             for name in order:
@@ -115,68 +131,65 @@ def section_policy(args) -> Section:
                     wall[(name, k)].append(t_wall)
                     cpu[(name, k)].append(t_cpu)
                     split[(name, k)].append(out[name].timings_s)
-            diff[k][0] = max(diff[k][0], float(np.abs(out["fast"].actions - out["eager"].actions).max()))
-            diff[k][1] = max(diff[k][1], float(np.abs(out["fast"].latents - out["eager"].latents).max()))
+            for name in PATHS:
+                d = diff[(name, k)]
+                d[0] = max(d[0], float(np.abs(out[name].actions - out["eager"].actions).max()))
+                d[1] = max(d[1], float(np.abs(out[name].latents - out["eager"].latents).max()))
     med = {key: statistics.median(v) for key, v in wall.items()}
     med_cpu = {key: statistics.median(v) for key, v in cpu.items()}
-    shares = {name: op_shares(policies[name], obs, AIM_K) for name in policies} if AIM_K in args.ks else {}
+    shares = ({name: op_shares(policies[name], obs, AIM_K) for name in ("eager", "traced")}
+              if AIM_K in args.ks else {})
 
     def part(name, k, what):
         return statistics.median(t[what] for t in split[(name, k)])
 
     lines = [
         f"Compact sim policy `{os.path.relpath(args.checkpoint, REPO)}` "
-        f"({sum(p.numel() for p in policies['fast'].model.parameters())} parameters), {obs_note}. "
+        f"({sum(p.numel() for p in policies['eager'].model.parameters())} parameters), {obs_note}. "
         f"{args.rounds} rounds after {args.warmup} warm-up rounds; in each round every K is drawn "
-        "by both paths on the same seed, one after the other, the order swapped every round "
-        "(AB BA AB ...). *eager*: `CompactFlowPolicy(fast=False)` (or `RECONVLA_COMPACT_FAST=0`), "
-        "the modules as they ran before this path existed; *fast*: the traced, frozen graphs "
-        "(the default). Wall: "
-        "`time.perf_counter` around `Policy.sample`; CPU: this thread's CPU time "
-        "(`time.thread_time`), which waiting for a core does not inflate; *per-round ratio*: fast / "
-        "eager of the two back-to-back calls of one round, its 10th–90th percentile over the "
-        "rounds (how much the machine's load moved it). The first fast call of "
-        "each K traces its graph (the first call of all also the prefix graph): in the warm-up, "
-        "not in the medians.", "",
-        "| K | eager ms | fast ms | **fast / eager (wall)** | per-round ratio p10–p90 | fast / eager (CPU) "
-        "| eager prefix + denoise ms | fast prefix + denoise ms | first fast call ms "
-        "| max \\|Δ\\| actions | max \\|Δ\\| latents |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    ratios = {}
+        "by the three paths on the same seed, one after the other, the order rotated every round. "
+        "*eager*: `CompactFlowPolicy(fast=False)` (or `RECONVLA_COMPACT_FAST=0`), the modules as "
+        "they ran before issue #18; *traced*: the traced, frozen TorchScript graphs (a checkpoint "
+        "without ONNX graphs, or weights changed since loading); *onnx*: the checkpoint's exported "
+        "graphs in ONNX Runtime (`policy/compact_onnx.py`; the default). Wall: `time.perf_counter` "
+        "around `Policy.sample`; CPU: this thread's CPU time (`time.thread_time`), which waiting for "
+        "a core does not inflate; *per-round ratio*: path / eager of the calls of one round, its "
+        "10th–90th percentile over the rounds (how much the machine's load moved it). The first "
+        "traced call of each K traces its graph: in the warm-up, not in the medians. Differences: "
+        "from the eager call on the same seed, unnormalised actions (m, rad; the grip is 0 / 1) "
+        "and z_a.", "",
+        "| K | path | ms | **/ eager (wall)** | per-round p10–p90 | / eager (CPU) | prefix + denoise ms "
+        "| first call ms | max \\|Δ\\| actions | max \\|Δ\\| latents |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    ratios = {name: {} for name in PATHS}
     for k in args.ks:
-        e, f = med[("eager", k)], med[("fast", k)]
-        ratios[k] = f / e
-        per_round = np.array(wall[("fast", k)]) / np.array(wall[("eager", k)])
-        lo, hi = np.quantile(per_round, [0.1, 0.9])
-        lines.append(
-            f"| {k} | {ms(e)} | {ms(f)} | **{f / e:.2f}** | {lo:.2f}–{hi:.2f} "
-            f"| {med_cpu[('fast', k)] / med_cpu[('eager', k)]:.2f} "
-            f"| {ms(part('eager', k, 'prefix'))} + {ms(part('eager', k, 'denoise'))} "
-            f"| {ms(part('fast', k, 'prefix'))} + {ms(part('fast', k, 'denoise'))} "
-            f"| {ms(first_ms[('fast', k)])} | {diff[k][0]:.1e} | {diff[k][1]:.1e} |")
+        e = med[("eager", k)]
+        for name in PATHS:
+            f = med[(name, k)]
+            ratios[name][k] = f / e
+            per_round = np.array(wall[(name, k)]) / np.array(wall[("eager", k)])
+            lo, hi = np.quantile(per_round, [0.1, 0.9])
+            d = diff[(name, k)]
+            lines.append(
+                f"| {k} | {name} | {ms(f)} | **{f / e:.2f}** | {lo:.2f}–{hi:.2f} "
+                f"| {med_cpu[(name, k)] / med_cpu[('eager', k)]:.2f} "
+                f"| {ms(part(name, k, 'prefix'))} + {ms(part(name, k, 'denoise'))} "
+                f"| {ms(first_ms[(name, k)])} | {d[0]:.1e} | {d[1]:.1e} |")
     lines.append("")
-    if AIM_K in ratios:
-        lines += [f"Aim — K = {AIM_K} sampling at most {AIM_RATIO}× the eager call: "
-                  f"**{'met' if ratios[AIM_K] <= AIM_RATIO else 'not met'}** "
-                  f"({ratios[AIM_K]:.3f} wall; "
-                  f"{med_cpu[('fast', AIM_K)] / med_cpu[('eager', AIM_K)]:.3f} in CPU time).", ""]
-    identical = all(d == 0.0 for pair in diff.values() for d in pair)
-    same = ("bit-identical in every timed pair" if identical
-            else "the largest differences over the timed pairs are in the table")
-    lines += [f"Outputs: {same} ({args.rounds * len(args.ks)} pairs, the same seed each).", ""]
     if shares:
         groups = list(next(iter(shares.values())))
-        lines += [f"Where a K = {AIM_K} call's time goes (5 calls under `torch.profiler` after "
-                  "the timing: each operator group's self time over the calls' wall time; "
-                  "the profiler adds its own cost per operation, so these are rough shares):", "",
+        lines += [f"Where a K = {AIM_K} call's time goes in the torch paths (5 calls under "
+                  "`torch.profiler` after the timing: each operator group's self time over the calls' "
+                  "wall time; the profiler adds its own cost per operation, so these are rough shares):", "",
                   "| path | " + " | ".join(groups) + " |", "|---|" + "---:|" * len(groups)]
         for name, sh in shares.items():
             lines.append(f"| {name} | " + " | ".join(f"{sh[g]:.0%}" for g in groups) + " |")
         lines.append("")
-    return Section("Policy sampling: eager modules vs traced graphs", lines,
-                   {"ratios": ratios, "identical": identical, "shares": shares,
-                    "fast_ms": {k: med[("fast", k)] * 1e3 for k in args.ks},
-                    "eager_ms": {k: med[("eager", k)] * 1e3 for k in args.ks}})
+    return Section("Policy sampling: eager modules, traced graphs, ONNX Runtime", lines,
+                   {"ratios": ratios, "shares": shares, "diff": diff,
+                    "ms": {key: v * 1e3 for key, v in med.items()},
+                    "aim": ("K = 10 compact sampling (the default path) / eager", ratios["onnx"].get(AIM_K),
+                            "<=", AIM_RATIO)})
 
 
 OP_GROUPS = {"matrix products (addmm)": ("aten::addmm", "aten::mm", "aten::bmm"),
@@ -202,158 +215,11 @@ def op_shares(policy: CompactFlowPolicy, obs: Observation, k: int) -> dict[str, 
     return out
 
 
-# ── startup: launch → policy loaded → first sample ───────────────────────
-
-STARTUP_CHILD = """
-import json, sys, time
-marks = {"start": time.monotonic()}
-import numpy as np, torch
-torch.set_num_threads(1)
-from reconvla_ur5.policy.compact import CompactFlowPolicy
-from reconvla_ur5.policy.protocol import Observation
-marks["imported"] = time.monotonic()
-policy = CompactFlowPolicy.from_checkpoint(sys.argv[1], fast=sys.argv[2] == "fast")
-marks["loaded"] = time.monotonic()
-rng = np.random.default_rng(0)
-obs = Observation({c: rng.integers(0, 256, (128, 128, 3), dtype=np.uint8) for c in ("scene", "wrist")},
-                  np.array([0.45, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0, 0.0]), "Move the wipes bottle near the red cup")
-policy.sample(obs, 10, torch.Generator().manual_seed(0))
-marks["first_sample"] = time.monotonic()
-policy.sample(obs, 10, torch.Generator().manual_seed(1))
-marks["second_sample"] = time.monotonic()
-print(json.dumps(marks))
-"""
-
-
-def section_startup(args) -> Section:
-    marks = {"eager": [], "fast": []}
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-    for rnd in range(args.startup_runs):
-        for name in (("eager", "fast") if rnd % 2 == 0 else ("fast", "eager")):
-            launch = time.monotonic()
-            done = subprocess.run([sys.executable, "-c", STARTUP_CHILD, str(args.checkpoint), name],
-                                  capture_output=True, text=True, env=env, cwd=REPO, timeout=300)
-            if done.returncode:
-                raise RuntimeError(f"startup child ({name}) failed:\n{done.stderr[-2000:]}")
-            m = json.loads(done.stdout.strip().splitlines()[-1])
-            marks[name].append({"interpreter": m["start"] - launch, "imports": m["imported"] - m["start"],
-                                "load": m["loaded"] - m["imported"], "launch_to_loaded": m["loaded"] - launch,
-                                "first": m["first_sample"] - m["loaded"],
-                                "second": m["second_sample"] - m["first_sample"],
-                                "launch_to_first": m["first_sample"] - launch})
-    cols = ("interpreter", "imports", "load", "launch_to_loaded", "first", "second", "launch_to_first")
-    med = {n: {c: statistics.median(r[c] for r in rows) for c in cols} for n, rows in marks.items()}
-    lines = [
-        f"{args.startup_runs} fresh processes per path (`python -c`: import torch and the policy, "
-        "`from_checkpoint`, two K = 10 samples of random 128² frames; one torch thread), eager "
-        "and fast alternated; medians in ms. *interpreter*: launch until the child's first line "
-        "runs; the graphs are built on the first sample, so *first sample* holds their tracing.",
-        "",
-        "| path | interpreter | imports | from_checkpoint | **launch → loaded** | first K = 10 sample "
-        "| second sample | launch → first sample done |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for n in ("eager", "fast"):
-        r = med[n]
-        lines.append(f"| {n} | {ms(r['interpreter'])} | {ms(r['imports'])} | {ms(r['load'])} "
-                     f"| **{ms(r['launch_to_loaded'])}** | {ms(r['first'])} | {ms(r['second'])} "
-                     f"| {ms(r['launch_to_first'])} |")
-    build = med["fast"]["first"] - med["fast"]["second"]
-    lines += ["", f"The traced path costs nothing until the first sample, which then takes "
-              f"{ms(build)} ms more than a warm one (tracing and freezing the prefix and K = 10 "
-              f"graphs); each further K traces one more loop graph on its first call.", ""]
-    return Section("Start-up: launch → policy loaded → first sample", lines,
-                   {"launch_to_loaded_ms": {n: med[n]["launch_to_loaded"] * 1e3 for n in med},
-                    "first_build_ms": build * 1e3})
-
-
-# ── ort: what ONNX Runtime would give (not a dependency) ─────────────────
-
-
-def section_ort(args) -> Section:
-    try:
-        import onnx  # noqa: F401  (torch.onnx.export needs it)
-        import onnxruntime as ort
-    except ImportError as err:
-        return Section("ONNX Runtime (not measured)", [
-            f"Not measured: {err}. The project does not depend on ONNX Runtime; install "
-            "`onnxruntime` and `onnx` beside it to run this section.", ""])
-    from reconvla_ur5.policy.compact import _EulerLoop
-
-    obs, obs_note = twin_observation()
-    policy = CompactFlowPolicy.from_checkpoint(args.checkpoint, fast=True)
-    model = policy.model
-    images, words, state = policy.observation_tensors(obs)
-    assert policy.graphs.prepare(model)
-    with torch.inference_mode():
-        prefix = model.encode_prefix(images, words, state)  # eager, for model.denoise
-        graph_prefix = policy.graphs.encode_prefix(  # (k0, v0, ..., additive mask)
-            model, tuple(images[c] for c in model.config.cameras), words, state)
-    names = [f"prefix{i}" for i in range(len(graph_prefix))]
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = so.inter_op_num_threads = 1
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    rows, build, ort_ratio, ort_traced = [], {}, {}, {}
-    for k in args.ks:
-        noise = torch.randn((k, model.config.chunk_size, model.config.action_dim),
-                            generator=torch.Generator().manual_seed(k))
-        t0 = time.perf_counter()
-        buf = io.BytesIO()
-        with torch.no_grad():
-            import warnings
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                torch.onnx.export(_EulerLoop(model, k).eval(), (noise, graph_prefix), buf, dynamo=False,
-                                  input_names=["noise", *names], output_names=["x", "z", "v"],
-                                  opset_version=17)
-        t1 = time.perf_counter()
-        sess = ort.InferenceSession(buf.getvalue(), so, providers=["CPUExecutionProvider"])
-        build[k] = (t1 - t0, time.perf_counter() - t1)
-        feeds = {"noise": noise.numpy(),
-                 **{n: t.numpy() for n, t in zip(names, graph_prefix, strict=True)}}
-        with torch.inference_mode():
-            ref = model.denoise(prefix.expand(k), noise)
-            modes: dict[str, Callable] = {
-                "eager": lambda: model.denoise(prefix.expand(k), noise),
-                "traced": lambda: policy.graphs.denoise(model, graph_prefix, noise),
-                "ort": lambda: sess.run(None, feeds)}
-            x_ort, z_ort, _ = sess.run(None, feeds)
-            times = {m: [] for m in modes}
-            for rnd in range(args.warmup + args.rounds):
-                for m in (list(modes) if rnd % 2 == 0 else list(reversed(modes))):
-                    t = time.perf_counter()
-                    modes[m]()
-                    if rnd >= args.warmup:
-                        times[m].append(time.perf_counter() - t)
-        med = {m: statistics.median(v) for m, v in times.items()}
-        ort_ratio[k], ort_traced[k] = med["ort"] / med["eager"], med["ort"] / med["traced"]
-        rows.append(f"| {k} | {ms(med['eager'])} | {ms(med['traced'])} | {ms(med['ort'])} "
-                    f"| {med['traced'] / med['eager']:.2f} | {med['ort'] / med['eager']:.2f} "
-                    f"| {med['ort'] / med['traced']:.2f} "
-                    f"| {np.abs(x_ort - ref.actions.numpy()).max():.1e} / "
-                    f"{np.abs(z_ort - ref.latents.numpy()).max():.1e} "
-                    f"| {build[k][0]:.1f} + {build[k][1]:.2f} |")
-    lines = [
-        f"The denoising alone (the prefix excluded), {obs_note}: `CompactFlowModel.denoise` "
-        "(eager), the traced graph (`InferenceGraphs.denoise`) and the same `_EulerLoop` "
-        f"exported with `torch.onnx.export` (TorchScript exporter, opset 17) and run by ONNX "
-        f"Runtime {ort.__version__} (CPU provider, 1 intra-op thread, no spinning; installed "
-        "beside the project's environment, not a project dependency); "
-        f"{args.rounds} alternated rounds after {args.warmup} warm-ups, medians in ms.", "",
-        "| K | eager | traced | ORT | traced / eager | ORT / eager | ORT / traced "
-        "| ORT max \\|Δ\\| actions / latents (normalised) | export + session s |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|", *rows, ""]
-    return Section("ONNX Runtime: what the dependency would buy", lines,
-                   {"ort_over_eager": ort_ratio, "ort_over_traced": ort_traced})
-
-
-SECTIONS: dict[str, Callable[[argparse.Namespace], Section]] = {
-    "policy": section_policy, "startup": section_startup, "ort": section_ort}
-DEFAULT_SECTIONS = ("policy", "startup")
-
 GPU_NOTE = [
     "## On a GPU host (not measured: no GPU was used for this page)", "",
     "What to expect, from the structure of the call rather than from a measurement:", "",
-    "- **The traced path** is built for CPU float32 weights only (`InferenceGraphs.prepare`); a "
+    "- **The ONNX and traced paths** are built for CPU float32 weights only (`InferenceGraphs.prepare`; "
+    "the ONNX sessions use ORT's CPU provider and serve only the weights they were loaded with); a "
     "model moved to CUDA samples through the eager modules.",
     "- **CUDA graphs** are the GPU counterpart of this change and should matter more there. A "
     "K = 10 call is about a thousand kernels (10 steps × ~100 small operations), each an "
@@ -368,7 +234,7 @@ GPU_NOTE = [
     "a compile cost per K shape at start-up (tens of seconds is usual; dynamic shapes or a "
     "fixed set of K limit recompiles). On this CPU, in a side test, `torch.compile` of the Euler "
     "loop compiled for about two minutes and then ran no faster than the frozen trace, which "
-    "is why the CPU path uses `torch.jit.trace` + `torch.jit.freeze`.",
+    "is why the CPU fallback path uses `torch.jit.trace` + `torch.jit.freeze`.",
     "- **The π0 adapter** keeps LeRobot's model untouched. At full size its expert is 311 M "
     "parameters (`docs/bench-sampling.md`), so each denoising step is real GPU work and "
     "per-launch overhead a smaller share than here; LeRobot's own `compile_model` option "
@@ -376,76 +242,303 @@ GPU_NOTE = [
     "to be timed with `bench/sampling.py --full-size --device cuda`.", ""]
 
 
-def meaning(summaries: dict[str, dict]) -> list[str]:
+# ── the baseline's tree ──────────────────────────────────────────────────
+
+
+class Trees:
+    """The baseline revision checked out in a temporary ``git worktree`` (made on first use,
+    removed at the end of the run) and this working tree."""
+
+    def __init__(self, rev: str):
+        self.rev, self._tmp = rev, None
+
+    def get(self) -> dict[str, Path]:
+        if self._tmp is None:
+            import tempfile
+
+            self._tmp = Path(tempfile.mkdtemp(prefix="throughput-old-")) / "tree"
+            subprocess.run(["git", "worktree", "add", "--detach", str(self._tmp), self.rev], cwd=REPO,
+                           check=True, capture_output=True)
+        return {"baseline": self._tmp, "new": REPO}
+
+    def close(self) -> None:
+        if self._tmp is not None:
+            import shutil
+
+            subprocess.run(["git", "worktree", "remove", "--force", str(self._tmp)], cwd=REPO, capture_output=True,
+                           check=False)  # the folder goes below either way
+            shutil.rmtree(self._tmp.parent, ignore_errors=True)
+
+
+def tree_env() -> dict[str, str]:
+    from startup import _env
+
+    return _env({"OMP_NUM_THREADS": "1"})
+
+
+# ── loop: one seeded episode of `run`, baseline and new ─────────────────
+
+LOOP_SEED = 7
+LOOP_PARTS = ("observe", "policy_total", "cqr", "safety", "servo")
+
+
+def run_episode(tree: Path, env: dict) -> dict:
+    """One ``run`` episode in ``tree``: its steps' times (ms) and outcome."""
+    import shutil
+    import tempfile
+
+    out = Path(tempfile.mkdtemp(prefix="throughput-run-"))
+    try:
+        t0 = time.perf_counter()
+        done = subprocess.run([sys.executable, "-m", "reconvla_ur5.cli", "run", "--episodes", "1", "--seed",
+                               str(LOOP_SEED), "--quiet", "--out", str(out)], cwd=tree, env=env,
+                              capture_output=True, text=True, timeout=600, check=False)
+        process_s = time.perf_counter() - t0
+        if done.returncode != 0:
+            raise RuntimeError(f"run in {tree} exited {done.returncode}:\n{done.stderr[-2000:]}")
+        steps_file = Path(glob.glob(str(out / "episodes" / "*" / "steps.jsonl"))[0])
+        rows = [json.loads(line) for line in steps_file.read_text().splitlines()]
+        episode = json.loads((out / "summary.json").read_text())["episodes"][0]
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    steps = [r["timings_ms"]["step"] for r in rows]
+    return {"loop_ms": sum(steps), "step_ms": statistics.median(steps), "steps": len(rows),
+            "process_s": process_s, "success": episode["success"], "end": episode["end_reason"],
+            "parts": {p: statistics.median(r["timings_ms"].get(p, 0.0) for r in rows) for p in LOOP_PARTS}}
+
+
+def section_loop(args) -> Section:
+    trees, env = args.trees.get(), tree_env()
+    runs = {side: [] for side in trees}
+    for rnd in range(args.loop_rounds + 1):  # the first round warms the caches, unmeasured
+        for side in (("baseline", "new") if rnd % 2 == 0 else ("new", "baseline")):
+            r = run_episode(trees[side], env)
+            if rnd:
+                runs[side].append(r)
+    ratio = statistics.median(n["loop_ms"] / b["loop_ms"] for n, b in zip(runs["new"], runs["baseline"]))
+    med = {side: {k: statistics.median(r[k] for r in rs) for k in ("loop_ms", "step_ms", "process_s")}
+           for side, rs in runs.items()}
+    lines = [
+        f"`reconvla-ur5 run --episodes 1 --seed {LOOP_SEED}` on the default cell (`configs/sim.toml`: the "
+        "twin, the shipped compact policy, cqr, K = 10; sim clock) in the tree of "
+        f"`{args.trees.rev}` (*baseline*, the code when issue #18 was filed) and in this working tree "
+        f"(*new*), each a fresh process, alternated, {args.loop_rounds} rounds after one warm-up round. "
+        "*loop*: the episode's steps' `timings_ms.step` summed (observe, decide, check, execute; "
+        "start-up excluded); *new / baseline*: the median of the per-round ratios.", "",
+        "| tree | loop s | **new / baseline** | median step ms | " + " | ".join(f"{p} ms" for p in LOOP_PARTS)
+        + " | steps | outcome | process s |",
+        "|---|---:|---:|---:|" + "---:|" * len(LOOP_PARTS) + "---:|---|---:|"]
+    for side, rs in runs.items():
+        parts = " | ".join(f"{statistics.median(r['parts'][p] for r in rs):.1f}" for p in LOOP_PARTS)
+        ends = sorted({f"{'success' if r['success'] else 'failure'} ({r['end']})" for r in rs})
+        lines.append(f"| {side} | {med[side]['loop_ms'] / 1e3:.2f} | {f'**{ratio:.2f}**' if side == 'new' else ''} "
+                     f"| {med[side]['step_ms']:.1f} | {parts} | {'/'.join(str(s) for s in sorted({r['steps'] for r in rs}))} "
+                     f"| {', '.join(ends)} | {med[side]['process_s']:.2f} |")
+    lines.append("")
+    return Section("The whole loop: one seeded episode, baseline and new", lines,
+                   {"ratio": ratio, "med": med, "runs": runs,
+                    "aim": ("whole-loop wall time of a seeded episode, new / baseline", ratio, "<=", AIM_LOOP)})
+
+
+# ── twin: the controller per physics step, the servo stream vs bare mj_step ──
+
+
+def section_twin(args) -> Section:
+    import throughput_twin as tt
+
+    opts = argparse.Namespace(seconds=args.twin_seconds, baseline_rev=args.trees.rev)
+    runs = {"new": [], "baseline": []}
+    for _ in range(args.twin_rounds):
+        for impl in runs:
+            runs[impl].append(tt._run_worker(impl, "controller", opts))
+    cases = ("hold", "servoL 125 Hz, target held", "servoL 125 Hz")
+    med = {impl: {c: tt._median_of(rs, "controller", "cases", c) for c in cases} for impl, rs in runs.items()}
+    bare = {impl: tt._median_of(rs, "controller", "bare mj_step") for impl, rs in runs.items()}
+    lines = [
+        f"`bench/throughput_twin.py`'s controller workers (its page: `docs/bench-throughput-twin.md`), "
+        f"{args.twin_rounds} alternated rounds of {args.twin_seconds:g} simulated s per case: the twin of "
+        f"`{args.trees.rev}` (*baseline*) and the working tree's (*new*), the bench/twin.py scene, sim clock, "
+        "servo rate 125 Hz, physics step 2 ms. *vs bare mj_step*: the case's speed over bare `mj_step`'s on "
+        "the same twin's data, measured right before it.", "",
+        "| case | code | µs / physics step | controller µs / step | **vs bare mj_step** (wall) | vs bare (CPU) |",
+        "|---|---|---:|---:|---:|---:|"]
+    for impl in runs:
+        lines.append(f"| bare mj_step | {impl} | {bare[impl]['us_per_step']:.1f} | — | 1.00 | 1.00 |")
+    for c in cases:
+        for impl in runs:
+            m = med[impl][c]
+            lines.append(f"| {c} | {impl} | {m['us_per_step']:.1f} | {m['controller_us_per_step']:.1f} "
+                         f"| **{m['vs_bare']:.2f}** | {m['vs_bare_cpu']:.2f} |")
+    lines.append("")
+    servo = med["new"]["servoL 125 Hz"]["vs_bare"]
+    return Section("The twin: controller cost per physics step, servo stream vs bare mj_step", lines,
+                   {"med": med, "aim": ("lock-step servoL stream's speed / bare mj_step's", servo, ">=", AIM_SERVO)})
+
+
+# ── startup: launch → first step of `run`, baseline and new ─────────────
+
+
+def section_startup(args) -> Section:
+    from startup import time_run
+
+    trees, env = args.trees.get(), tree_env()
+    for tree in trees.values():  # bytecode and page caches
+        time_run(tree, 1, env)
+    rows = {side: [] for side in trees}
+    for rnd in range(args.startup_runs):
+        for side in (("baseline", "new") if rnd % 2 == 0 else ("new", "baseline")):
+            r = time_run(trees[side], 3, env)
+            r["before_step_s"] = r["first_step_s"] - r["step_s"]
+            rows[side].append(r)
+    cols = ("before_step_s", "first_step_s", "first_step_cpu_s", "step_s")
+    med = {side: {c: statistics.median(r[c] for r in rs) for c in cols} for side, rs in rows.items()}
+    ratio = med["new"]["before_step_s"] / med["baseline"]["before_step_s"]
+    lines = [
+        f"`bench/startup.py`'s measure (its page: `docs/bench-startup.md`): `reconvla-ur5 run --episodes 1 "
+        f"--max-steps 3` on the default cell, {args.startup_runs} fresh processes per tree, alternated, after "
+        "one warm-up each; medians in s. *launch → first step starts*: until the first `steps.jsonl` line "
+        "less that step's own time.", "",
+        "| tree | **launch → first step starts** | launch → first step recorded | CPU s by then | first step |",
+        "|---|---:|---:|---:|---:|"]
+    for side in rows:
+        m = med[side]
+        lines.append(f"| {side} | **{m['before_step_s']:.2f}** | {m['first_step_s']:.2f} | "
+                     f"{m['first_step_cpu_s']:.2f} | {m['step_s']:.2f} |")
+    lines += ["", f"new / baseline, launch → first step starts: **{ratio:.2f}**.", ""]
+    return Section("Start-up: launch → first step of `run`, baseline and new", lines,
+                   {"med": med, "aim": ("launch → first step, new / baseline", ratio, "<=", AIM_STARTUP)})
+
+
+SECTIONS: dict[str, Callable[[argparse.Namespace], Section]] = {
+    "policy": section_policy, "loop": section_loop, "twin": section_twin, "startup": section_startup}
+DEFAULT_SECTIONS = tuple(SECTIONS)
+
+
+def aims(summaries: dict[str, dict]) -> list[str]:
+    """The issue's four aims, as this run measured them."""
+    rows = []
+    for name, summary in summaries.items():
+        what, value, op, bound = summary["aim"]
+        met = value <= bound if op == "<=" else value >= bound
+        rows.append(f"| {what} | {name} | {value:.2f} | {op} {bound} | **{'met' if met else 'not met'}** |")
+    return ["## Issue #18's aims in this run", "", "| ratio | section | measured | aim | |",
+            "|---|---|---:|---|---|", *rows, ""]
+
+
+def product_gflop(config, k: int) -> float:
+    """GFLOP of the matrix products of one K-candidate call's Euler loop (2 per multiply-add),
+    from the model's sizes: the time MLP, per layer q / kv / out of both attentions, the two
+    attention products over the action tokens and over the prefix, and the MLP."""
+    m, w, h = k * config.chunk_size, config.width, config.chunk_size
+    prefix = len(config.cameras) * config.tokens_per_camera + config.max_words + 1
+    per_layer = (m * w * w * 4 + m * w * 2 * w  # self: q, kv, out; cross: q, out
+                 + 2 * m * h * w  # self-attention scores and values (each candidate's H tokens)
+                 + 2 * m * prefix * w  # cross-attention to the prefix
+                 + 2 * m * w * config.mlp_ratio * w)
+    step = m * config.action_dim * w + m * 2 * w * w + m * w * w + config.expert_layers * per_layer \
+        + m * w * config.action_dim
+    return 2 * step * config.num_steps / 1e9
+
+
+def matmul_gflops(m: int, k: int, n: int, repeats: int) -> float:
+    """This core's float32 rate (GFLOP/s, one thread) for an (m × k) @ (k × n) product, best of
+    ``repeats`` (each timed over enough products to last ~10 ms)."""
+    a, b = torch.randn(m, k), torch.randn(k, n)
+    per = max(1, int(1e7 / (2 * m * k * n) * 100))  # ~10 ms at 100 GFLOP/s
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for _ in range(per):
+            torch.mm(a, b)
+        best = min(best, (time.perf_counter() - t) / per)
+    return 2 * m * k * n / best / 1e9
+
+
+def meaning(summaries: dict[str, dict], config) -> list[str]:
     """The reading of the figures, from what the sections measured."""
     out = ["## What the figures mean", ""]
-    pol = summaries.get("policy")
+    pol, loop = summaries.get("policy"), summaries.get("loop")
+    floor_ms = None
     if pol:
         r = pol["ratios"]
-        ks = sorted(r)
+        worst = max(d for (name, _), pair in pol["diff"].items() if name == "onnx" for d in pair[1:])
         out.append(
-            "- **Per-call overhead is gone, the arithmetic is not**: the traced path is "
-            + ", ".join(f"{r[k]:.2f}× the eager call at K = {k}" for k in ks)
-            + ". Both paths do the same products on the same operands (hence the identical "
-            "outputs); what the graphs remove — Python's module calls and dispatch of ~100 "
-            "operations per step, the per-step time embedding, the K-fold expanded prefix and "
-            "its mask conversion in every attention — is mostly a cost per operation, nearly "
-            "the same at every K, while the products grow with K. "
-            "So the saving is largest at K = 1 and the ratio tends to 1 as K grows. The ratio also "
-            "moves with the machine's load, more between runs than within one (the p10–p90 "
-            "column): compare runs made at a similar load.")
-        sh = pol.get("shares", {}).get("fast")
-        if sh and AIM_K in r:
-            arith = 1.0 - sh[OTHER]
+            "- **The policy**: ONNX Runtime samples at "
+            + ", ".join(f"{r['onnx'][k]:.2f}× the eager call at K = {k}" for k in sorted(r["onnx"]))
+            + "; the traced graphs at " + ", ".join(f"{r['traced'][k]:.2f}×" for k in sorted(r["traced"]))
+            + f". The ONNX path's z_a stays within {worst:.1e} of the eager model's (the issue's bound: 1e-5); "
+            "it runs ORT's basic graph optimisations only, because its fused layer-norm / GELU / attention "
+            "kernels drifted to 1.7e-5 over the ten Euler steps at the same speed. Both fast paths remove "
+            "per-operation overhead (Python, dispatch, the per-step time embedding, the K-fold expanded "
+            "prefix); what is left is the arithmetic.")
+        if AIM_K in r["onnx"]:
+            gflop = product_gflop(config, AIM_K)
+            rows = AIM_K * config.chunk_size
+            peak = matmul_gflops(1024, 1024, 1024, 5)
+            rate = matmul_gflops(rows, config.width, config.mlp_ratio * config.width, 20)
+            floor_ms = gflop / rate * 1e3
             out.append(
-                f"- **What bounds the K = {AIM_K} ratio ({r[AIM_K]:.3f})**: in the traced call about "
-                f"{arith:.0%} of the time is inside the kernels themselves (matrix products "
-                f"{sh['matrix products (addmm)']:.0%}, GELU {sh['GELU']:.0%}, attention "
-                f"{sh['attention kernels']:.0%}, norms {sh['layer / group norms']:.0%}), the same "
-                "kernels on the same shapes as the eager call. The 80-row products already run "
-                "near this core's single-thread float32 rate (MKL, AVX2; in a side test an "
-                "80 × 128 × 512 product ran at 60–70 GFLOP/s, a 1024³ one at 55–70). Reordering the "
-                "same maths gains little more: a side-test variant that also fused products "
-                "(q with kv, the time half of the first projection folded into a bias, weights "
-                "pre-transposed, padding sliced away) was about 1–3 ms faster at K = 10 and no "
-                "longer bit-identical (latents off by up to ~1e-5), so it was not kept. Going "
-                "clearly below needs faster kernels (the ONNX Runtime section) or another "
-                "set-up — bf16 or fewer Euler steps (other maths), more threads (the policy "
-                "pins one) — none of which this change makes.")
-    ort = summaries.get("ort")
-    if ort and ort.get("ort_over_eager"):
-        o, t = ort["ort_over_eager"], ort["ort_over_traced"]
+                f"- **The arithmetic floor**: a K = {AIM_K} call's products are {gflop:.2f} GFLOP (from the "
+                f"model's sizes: `product_gflop`). On one thread this core multiplies float32 at {rate:.0f} "
+                f"GFLOP/s in the model's largest product ({rows} × {config.width} × "
+                f"{config.mlp_ratio * config.width}, the MLP's; {peak:.0f} GFLOP/s in a 1024³ one), both "
+                f"measured in this run: the products alone take {floor_ms:.1f} ms at that rate. The ONNX path "
+                f"takes {pol['ms'][('onnx', AIM_K)]:.1f} ms ({pol['ms'][('onnx', AIM_K)] / floor_ms:.1f}× the "
+                f"floor), the eager one {pol['ms'][('eager', AIM_K)]:.1f} ms.")
+    if loop:
+        new, base = loop["med"]["new"], loop["med"]["baseline"]
+        parts = {p: statistics.median(r["parts"][p] for r in loop["runs"]["new"]) for p in LOOP_PARTS}
+        line = (f"- **The whole loop**: a seeded episode's loop takes {loop['ratio']:.2f}× the baseline's "
+                f"(median step {new['step_ms']:.1f} vs {base['step_ms']:.1f} ms). Of the new step, the policy "
+                f"is {parts['policy_total']:.1f} ms, observing (two 128² renders) {parts['observe']:.1f} ms, "
+                f"the servo stream {parts['servo']:.1f} ms.")
+        if floor_ms is not None:
+            best = new["step_ms"] - parts["policy_total"] + floor_ms
+            reach = best / base["step_ms"]
+            line += (f" A policy doing nothing but its products at that rate ({floor_ms:.1f} ms), everything "
+                     f"else as now, would give a {best:.1f} ms step, {reach:.2f}× the baseline's")
+            line += (f": even that misses the ≤ {AIM_LOOP}× aim. " if reach > AIM_LOOP else
+                     f", just inside the ≤ {AIM_LOOP}× aim: reaching it needs the policy at its arithmetic "
+                     "floor, with no time left for attention, norms, GELU or the prefix. ")
+            line += ("Below that lie less arithmetic per decision (fewer Euler steps or candidates, a smaller "
+                     "model, lower precision) or other frames (the renders; the policy was trained on "
+                     "these): changes of behaviour the issue rules out.")
+        out.append(line)
+    twin = summaries.get("twin")
+    if twin:
+        m = twin["med"]["new"]
         out.append(
-            "- **ONNX Runtime** runs the same loop at "
-            + ", ".join(f"{o[k]:.2f}× the eager denoising ({t[k]:.2f}× the traced graph) at K = {k}"
-                        for k in sorted(o))
-            + ". Where it is faster than the traced graph, the likely reasons are its products on "
-            "weights packed once at session start (MLAS) and its fused GELU / layer-norm kernels; "
-            "where the products dominate (large K) the two come close. It would cost two dependencies (`onnxruntime`, "
-            "and `onnx` for the export), an export of several seconds per K at start-up (or a "
-            "cache of exported files), and bit-identity (differences up to ~3e-6). Not adopted here; "
-            "the project's dependencies are not this change's to add.")
+            f"- **The twin**: the servoL stream runs at {m['servoL 125 Hz']['vs_bare']:.2f}× bare `mj_step` "
+            f"(baseline {twin['med']['baseline']['servoL 125 Hz']['vs_bare']:.2f}×); with the target held "
+            f"(the per-step controller alone) {m['servoL 125 Hz, target held']['vs_bare']:.2f}×. What is left "
+            "is the interpreter: per servo period the servoL call (argument checks, the warm-started IK, the "
+            "filter's retarget) and per physics step the gripper's force loop and the contact check, each a "
+            "few dozen µs of Python beside a ~40 µs `mj_step` (`docs/bench-throughput-twin.md`). Reaching "
+            f"{AIM_SERVO}× takes that code out of the interpreter (compiled, as a MuJoCo control callback).")
     st = summaries.get("startup")
     if st:
-        lo = st["launch_to_loaded_ms"]
+        m = st["med"]
         out.append(
-            f"- **Start-up**: both paths run the same code until the first sample (the graphs are "
-            f"lazy), so launch → loaded does not depend on the path (here {lo['eager']:.0f} vs "
-            f"{lo['fast']:.0f} ms: the machine's spread between processes); the first K = 10 "
-            f"sample pays ~{st['first_build_ms']:.0f} ms of tracing once per process, and each new "
-            "K its own loop graph. A caller with a deadline on its first decision (a remote "
-            "policy's `timeout_s`) can take one sample at start-up to pay it early.")
+            f"- **Start-up**: launch → first step {m['new']['before_step_s']:.2f} s against "
+            f"{m['baseline']['before_step_s']:.2f} s ({st['aim'][1]:.2f}×). The ONNX graphs load in ~0.2 s "
+            "where the traced path traced for ~0.8 s; `scipy.stats` is no longer imported; importing torch "
+            "(~1.5–2 s, the CUDA build's libraries) is most of what remains, and the loop needs it for its "
+            "noise generator (`torch.Generator`) and the CQR model.")
     return out + [""]
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sections", default=",".join(DEFAULT_SECTIONS),
-                   help=f"comma-separated, from {', '.join(SECTIONS)} (default: {','.join(DEFAULT_SECTIONS)})")
-    p.add_argument("--rounds", type=int, default=21, help="timed rounds per section (each path once per K)")
+                   help=f"comma-separated, from {', '.join(SECTIONS)} (default: all)")
+    p.add_argument("--rounds", type=int, default=21, help="timed rounds of the policy section (each path once per K)")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--ks", type=int, nargs="+", default=list(KS))
-    p.add_argument("--startup-runs", type=int, default=5, help="fresh processes per path")
+    p.add_argument("--loop-rounds", type=int, default=3, help="episodes per tree in the loop section")
+    p.add_argument("--twin-rounds", type=int, default=3, help="worker rounds per twin in the twin section")
+    p.add_argument("--twin-seconds", type=float, default=2.0, help="simulated seconds per twin case")
+    p.add_argument("--startup-runs", type=int, default=5, help="fresh processes per tree")
+    p.add_argument("--baseline-rev", default=BASELINE_REV, help="the revision to compare with (loop, twin, startup)")
     p.add_argument("--checkpoint", type=Path, default=CHECKPOINT)
     p.add_argument("--write", nargs="?", type=Path, const=DOC, default=None, metavar="PATH",
                    help=f"also write the markdown (default path {os.path.relpath(DOC, REPO)})")
@@ -456,28 +549,38 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--sections: unknown {unknown}; choose from {', '.join(SECTIONS)}")
     if args.rounds < 15 or args.warmup < 1:
         p.error("--rounds must be >= 15 and --warmup >= 1")
+    if min(args.loop_rounds, args.twin_rounds, args.startup_runs) < 1 or args.twin_seconds <= 0:
+        p.error("--loop-rounds, --twin-rounds, --startup-runs and --twin-seconds must be positive")
     args.checkpoint = args.checkpoint.resolve()
+    args.trees = Trees(args.baseline_rev)
     torch.set_num_threads(1)
     started = datetime.datetime.now(datetime.timezone.utc)
     load0, t0 = os.getloadavg(), time.perf_counter()
     sections = []
-    for name in names:
-        print(f"section {name} ...", flush=True)
-        sections.append(SECTIONS[name](args))
+    try:
+        for name in names:
+            print(f"section {name} ...", flush=True)
+            sections.append(SECTIONS[name](args))
+    finally:
+        args.trees.close()
     summaries = {name: sec.summary for name, sec in zip(names, sections, strict=True)}
     load1 = os.getloadavg()
     cmd = " ".join(["bench/throughput.py", *(argv if argv is not None else sys.argv[1:])])
+    import onnxruntime
+
     lines = [
-        "# Throughput: the parts of a demo step, side by side", "",
+        "# Throughput: the loop and its parts, baseline and new side by side (issue #18)", "",
         f"`{cmd}`, {started:%Y-%m-%d %H:%M} UTC; {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores, torch {torch.__version__}, 1 torch thread; load average "
+        f"{os.cpu_count()} cores, torch {torch.__version__}, ONNX Runtime {onnxruntime.__version__}, one "
+        f"thread each; load average "
         f"{load0[0]:.1f} / {load0[1]:.1f} / {load0[2]:.1f} (1 / 5 / 15 min) at the start, "
         f"{load1[0]:.1f} / {load1[1]:.1f} / {load1[2]:.1f} at the end (other jobs share this "
         f"machine: absolute times move with them, the side-by-side ratios much less); "
-        f"{time.perf_counter() - t0:.0f} s in all.", ""]
+        f"{time.perf_counter() - t0:.0f} s in all. Baseline: `{args.baseline_rev}`.", "",
+        *aims(summaries)]
     for s in sections:
         lines += [f"## {s.title}", "", *s.lines]
-    lines += meaning(summaries)
+    lines += meaning(summaries, CompactFlowPolicy.from_checkpoint(args.checkpoint, fast=False).config)
     if "policy" in names:
         lines += GPU_NOTE
     text = "\n".join(lines)
