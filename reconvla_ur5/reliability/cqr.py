@@ -33,14 +33,13 @@ Several ``taus`` may be trained at once (pinball loss averaged over them); ``pre
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import torch
-from torch import nn
 
 from reconvla_ur5.conventions import ACTION_DIM, POSE_DIMS
 
@@ -123,39 +122,81 @@ def conformal_rank(n: int, alpha: float) -> int:
     return max(k, 1)
 
 
-class _QuantileMLP(nn.Module):
-    """Standardise → MLP → (n, n_taus, n_dims) quantiles in target units.
+@functools.cache
+def _mlp_class():
+    """The trainable model (torch, imported only to fit: scoring runs on ``_MLP``'s numpy)."""
+    import torch
+    from torch import nn
 
-    The standardisation and target scale are buffers, so they travel with the weights and the
-    runtime path needs no per-call conversion.
-    """
+    class _QuantileMLP(nn.Module):
+        """Standardise → MLP → (n, n_taus, n_dims) quantiles in target units.
 
-    def __init__(self, width: int, hidden: Sequence[int], n_taus: int, n_dims: int):
-        super().__init__()
-        layers: list[nn.Module] = []
-        last = width
-        for h in hidden:
-            layers += [nn.Linear(last, h), nn.ReLU()]
-            last = h
-        layers.append(nn.Linear(last, n_taus * n_dims))
-        self.net = nn.Sequential(*layers)
-        self.n_taus, self.n_dims = n_taus, n_dims
-        self.register_buffer("x_mean", torch.zeros(width))
-        self.register_buffer("x_inv_std", torch.ones(width))
-        self.register_buffer("t_scale", torch.ones(n_dims))
+        The standardisation and target scale are buffers, so they travel with the weights.
+        """
 
-    def scaled(self, x: torch.Tensor) -> torch.Tensor:
-        out = self.net((x - self.x_mean) * self.x_inv_std)
-        return out.view(-1, self.n_taus, self.n_dims)
+        def __init__(self, width: int, hidden: Sequence[int], n_taus: int, n_dims: int):
+            super().__init__()
+            layers: list[nn.Module] = []
+            last = width
+            for h in hidden:
+                layers += [nn.Linear(last, h), nn.ReLU()]
+                last = h
+            layers.append(nn.Linear(last, n_taus * n_dims))
+            self.net = nn.Sequential(*layers)
+            self.n_taus, self.n_dims = n_taus, n_dims
+            self.register_buffer("x_mean", torch.zeros(width))
+            self.register_buffer("x_inv_std", torch.ones(width))
+            self.register_buffer("t_scale", torch.ones(n_dims))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.scaled(x) * self.t_scale
+        def scaled(self, x: torch.Tensor) -> torch.Tensor:
+            out = self.net((x - self.x_mean) * self.x_inv_std)
+            return out.view(-1, self.n_taus, self.n_dims)
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.scaled(x) * self.t_scale
+
+    return _QuantileMLP
 
 
-def _pinball(pred: torch.Tensor, y: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
-    """Mean pinball loss; ``pred`` (n, T, D), ``y`` (n, 1, D), ``taus`` (1, T, 1)."""
+def _pinball(pred, y, taus):
+    """Mean pinball loss (torch tensors); ``pred`` (n, T, D), ``y`` (n, 1, D), ``taus`` (1, T, 1)."""
+    import torch
+
     u = y - pred
     return torch.maximum(taus * u, (taus - 1.0) * u).mean()
+
+
+class _MLP:
+    """The fitted model's forward pass in numpy float32, the same operations as the torch
+    module's (standardise, Linear + ReLU layers, output, target scale): scoring a decision's
+    candidates needs no torch, so a ``run`` does not import it. Its arrays carry the torch
+    module's ``state_dict`` names, the artifact's keys."""
+
+    def __init__(self, arrays: dict[str, np.ndarray], n_hidden: int, n_taus: int, n_dims: int):
+        self.arrays = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in arrays.items()}
+        self.layers = [(self.arrays[f"net.{2 * i}.weight"].T.copy(), self.arrays[f"net.{2 * i}.bias"])
+                       for i in range(n_hidden + 1)]
+        self.n_taus, self.n_dims = n_taus, n_dims
+
+    @staticmethod
+    def shapes(width: int, hidden: Sequence[int], n_taus: int, n_dims: int) -> dict[str, tuple[int, ...]]:
+        """Every array's shape, for sizes an array can have (``OverflowError`` past 2**63 − 1)."""
+        if max(width, *hidden, n_taus * n_dims) >= 2 ** 63:
+            raise OverflowError("a size is 2**63 or more: no array has it")
+        out, last = {"x_mean": (width,), "x_inv_std": (width,), "t_scale": (n_dims,)}, width
+        for i, h in enumerate([*hidden, n_taus * n_dims]):
+            out[f"net.{2 * i}.weight"], out[f"net.{2 * i}.bias"] = (h, last), (h,)
+            last = h
+        return out
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        a = self.arrays
+        h = (x - a["x_mean"]) * a["x_inv_std"]
+        for i, (w_t, b) in enumerate(self.layers):
+            h = h @ w_t + b
+            if i < len(self.layers) - 1:
+                np.maximum(h, 0.0, out=h)
+        return h.reshape(-1, self.n_taus, self.n_dims) * a["t_scale"]
 
 
 def _column_moments(x: np.ndarray, rows: np.ndarray, chunk: int = 8192
@@ -235,7 +276,7 @@ class CQR:
         self.offset: float | None = None
         self.n_cal: int | None = None
         self.history: dict = {}
-        self._model: _QuantileMLP | None = None
+        self._model: _MLP | None = None
         self._source = "this CQR"
 
     # ---------------------------------------------------------------- targets and shapes
@@ -280,23 +321,28 @@ class CQR:
                                  f"early stopping")
             tr_idx, va_idx = np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
+        import torch
+
         prev_threads = torch.get_num_threads()
         torch.set_num_threads(self.num_threads)
         try:
             model = self._train(x, y, tr_idx, va_idx, width)
         finally:
             torch.set_num_threads(prev_threads)
-        self._model, self.feature_width = model, width
+        arrays = {k: v.detach().numpy() for k, v in model.state_dict().items()}
+        self._model = _MLP(arrays, len(self.hidden), len(self.taus), self._n_dims)
+        self.feature_width = width
         self.offset, self.n_cal = None, None
         self._source = "this CQR"
         self.history["fit_seconds"] = time.perf_counter() - t0
         return self
 
-    def _train(self, x: np.ndarray, y: np.ndarray, tr_idx: np.ndarray, va_idx: np.ndarray,
-               width: int) -> _QuantileMLP:
+    def _train(self, x: np.ndarray, y: np.ndarray, tr_idx: np.ndarray, va_idx: np.ndarray, width: int):
+        import torch
+
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
-            model = _QuantileMLP(width, self.hidden, len(self.taus), self._n_dims)
+            model = _mlp_class()(width, self.hidden, len(self.taus), self._n_dims)
         gen = torch.Generator().manual_seed(self.seed)
 
         mean, std = _column_moments(x, tr_idx)
@@ -349,6 +395,8 @@ class CQR:
 
     @staticmethod
     def _eval_loss(model, xt, yt, idx, taus, chunk: int = 8192) -> float:
+        import torch
+
         model.eval()
         total = 0.0
         with torch.no_grad():
@@ -374,8 +422,7 @@ class CQR:
                 finite_matrix("X", x)  # raises, naming the rows
         elif nonfinite != "nan":
             raise ValueError(f"nonfinite must be 'raise' or 'nan'; got {nonfinite!r}")
-        with torch.inference_mode():
-            out = self._model(torch.from_numpy(x)).numpy().astype(np.float64)
+        out = self._model(x).astype(np.float64)
         if nonfinite == "nan":
             out[~np.isfinite(x).all(axis=1)] = np.nan
         return out
@@ -457,8 +504,7 @@ class CQR:
         (configuration, offset, training summary) into ``folder``, atomically."""
         if self._model is None:
             raise RuntimeError("CQR is not fitted: nothing to save")
-        arrays = {k: v.detach().numpy() for k, v in self._model.state_dict().items()}
-        return save_artifact(folder, _ARTIFACT, "CQR", arrays, self._config())
+        return save_artifact(folder, _ARTIFACT, "CQR", self._model.arrays, self._config())
 
     @classmethod
     def load(cls, folder) -> CQR:
@@ -480,24 +526,21 @@ class CQR:
         except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: int(Infinity)
             raise ValueError(f"{source}: {exc}") from None
         st_path = Path(folder) / f"{_ARTIFACT}.safetensors"
-        # The sizes in the JSON are checked against the tensors before anything is allocated:
-        # a corrupt width (1e9) would otherwise ask torch for hundreds of GB.
-        if len(self.hidden) > len(arrays):  # each layer holds tensors; a million would take long to build
+        # The sizes in the JSON are checked against the tensors' shapes: nothing is allocated
+        # from them (a corrupt width of 1e9 only fails to match).
+        if len(self.hidden) > len(arrays):  # each layer holds tensors
             raise ValueError(f"{source}: field 'hidden' has {len(self.hidden)} layers; "
                              f"{st_path.name} holds {len(arrays)} tensors")
         try:
-            with torch.device("meta"):
-                expected = _QuantileMLP(width, self.hidden, len(self.taus), self._n_dims).state_dict()
-        except (TypeError, RuntimeError, OverflowError) as exc:  # a size torch cannot describe (2**63)
+            expected = _MLP.shapes(width, self.hidden, len(self.taus), self._n_dims)
+        except OverflowError as exc:
             raise ValueError(f"{source}: fields 'feature_width' / 'hidden' out of range: "
-                             f"{str(exc).splitlines()[0]}") from None
+                             f"OverflowError: {exc}") from None
         extra = sorted(set(arrays) - set(expected))
         if extra:
             raise ValueError(f"{st_path}: unexpected tensor(s) {', '.join(extra)}")
-        checked = {k: expect_array(arrays, k, tuple(v.shape), st_path) for k, v in expected.items()}
-        model = _QuantileMLP(width, self.hidden, len(self.taus), self._n_dims)
-        model.load_state_dict({k: torch.from_numpy(a.astype(np.float32)) for k, a in checked.items()})
-        model.eval()
+        checked = {k: expect_array(arrays, k, shape, st_path) for k, shape in expected.items()}
+        model = _MLP(checked, len(self.hidden), len(self.taus), self._n_dims)
         offset = cfg["offset"]
         if offset is not None and not (isinstance(offset, (int, float))
                                        and math.isfinite(offset)):
