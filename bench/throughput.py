@@ -100,13 +100,14 @@ def twin_observation() -> tuple[Observation, str]:
 # ── policy: eager vs traced sampling ─────────────────────────────────────
 
 
-def policy_paths(checkpoint: Path) -> dict[str, CompactFlowPolicy]:
-    traced = CompactFlowPolicy.from_checkpoint(checkpoint, fast=True)
-    onnx = CompactFlowPolicy.from_checkpoint(checkpoint, fast=True)
-    if onnx.onnx is None:
+def policy_paths(checkpoint: Path) -> dict:
+    from reconvla_ur5.policy.compact_onnx import OnnxCompactPolicy
+
+    onnx = OnnxCompactPolicy.open(checkpoint)
+    if onnx is None:
         raise SystemExit(f"{checkpoint}: no ONNX graphs for its weights (reconvla-ur5 export-policy)")
-    traced.onnx = None
-    return {"eager": CompactFlowPolicy.from_checkpoint(checkpoint, fast=False), "traced": traced, "onnx": onnx}
+    return {"eager": CompactFlowPolicy.from_checkpoint(checkpoint, fast=False),
+            "traced": CompactFlowPolicy.from_checkpoint(checkpoint, fast=True), "onnx": onnx}
 
 
 def section_policy(args) -> Section:
@@ -149,9 +150,10 @@ def section_policy(args) -> Section:
         f"{args.rounds} rounds after {args.warmup} warm-up rounds; in each round every K is drawn "
         "by the three paths on the same seed, one after the other, the order rotated every round. "
         "*eager*: `CompactFlowPolicy(fast=False)` (or `RECONVLA_COMPACT_FAST=0`), the modules as "
-        "they ran before issue #18; *traced*: the traced, frozen TorchScript graphs (a checkpoint "
-        "without ONNX graphs, or weights changed since loading); *onnx*: the checkpoint's exported "
-        "graphs in ONNX Runtime (`policy/compact_onnx.py`; the default). Wall: `time.perf_counter` "
+        "they ran before issue #18; *traced*: its traced, frozen TorchScript graphs (a checkpoint "
+        "without ONNX graphs, or weights changed since loading); *onnx*: `OnnxCompactPolicy`, the "
+        "checkpoint's exported graphs in ONNX Runtime (`policy/compact_onnx.py`; what the loop "
+        "gets). All three draw the same noise from a `torch.Generator`. Wall: `time.perf_counter` "
         "around `Policy.sample`; CPU: this thread's CPU time (`time.thread_time`), which waiting for "
         "a core does not inflate; *per-round ratio*: path / eager of the calls of one round, its "
         "10th–90th percentile over the rounds (how much the machine's load moved it). The first "
@@ -520,10 +522,12 @@ def meaning(summaries: dict[str, dict], config) -> list[str]:
         m = st["med"]
         out.append(
             f"- **Start-up**: launch → first step {m['new']['before_step_s']:.2f} s against "
-            f"{m['baseline']['before_step_s']:.2f} s ({st['aim'][1]:.2f}×). The ONNX graphs load in ~0.2 s "
-            "where the traced path traced for ~0.8 s; `scipy.stats` is no longer imported; importing torch "
-            "(~1.5–2 s, the CUDA build's libraries) is most of what remains, and the loop needs it for its "
-            "noise generator (`torch.Generator`) and the CQR model.")
+            f"{m['baseline']['before_step_s']:.2f} s ({st['aim'][1]:.2f}×). A `run` on the twin no "
+            "longer imports torch (1.5–2 s here: the CUDA build's libraries): the policy samples through "
+            "ONNX Runtime (its sessions load in ~0.2 s where the traced path traced for ~0.8 s), CQR "
+            "scores with a numpy forward pass, and the candidates' noise comes from `SeededNoise` "
+            "(torch's CPU stream in numpy); nor `scipy` (`scipy.stats`, `scipy.spatial`, `scipy.linalg`: "
+            "rotations and the SMD solve in numpy).")
     return out + [""]
 
 

@@ -60,7 +60,7 @@ def _trial_runner_class():
         def __init__(self, spec, provenance: dict, files: dict[str, str], root: str):
             import os
 
-            from reconvla_ur5.policy.compact import FAST_ENV
+            from reconvla_ur5.policy.compact_config import FAST_ENV
 
             # The compact policy's traced graphs hung an actor that Ray restarted after a crash
             # (tests/campaign/test_ray_backend.py): no tracing here. A checkpoint's ONNX graphs

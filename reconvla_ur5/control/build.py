@@ -71,11 +71,12 @@ def load_policy(cfg: LoopConfig):
             raise
         return policy
     if p.kind == "compact":
-        from reconvla_ur5.policy.compact import CONFIG_FILE, WEIGHTS_FILE, CompactFlowPolicy
+        from reconvla_ur5.policy.checkpoint import load_compact
+        from reconvla_ur5.policy.compact_config import CONFIG_FILE, WEIGHTS_FILE
 
         folder = _require(p.checkpoint, (CONFIG_FILE, WEIGHTS_FILE), "compact policy checkpoint",
                           "[policy] checkpoint", cfg.source, "train it with `reconvla-ur5 train-policy`")
-        policy = CompactFlowPolicy.from_checkpoint(folder)
+        policy = load_compact(folder)
         policy.warm_up(cfg.reliability.k)
         return policy
     from reconvla_ur5.policy.pi0 import Pi0Adapter

@@ -12,6 +12,7 @@ SIGINT / SIGTERM end such a run cleanly.
 from __future__ import annotations
 
 import signal
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Self
@@ -186,18 +187,22 @@ def run_episodes(cfg, *, task_name: str, condition: str, episodes: int, seed: in
     ``operator`` (an ``OperatorChannel``) lets a panel or the command line watch the steps and
     answer SMD halts; ``progress(name, steps)``, when given, makes a step observer for each
     episode (with a ``close()``)."""
-    import torch
-
-    from reconvla_ur5.control.build import check_parts, load_policy, load_reliability, open_cell
+    from reconvla_ur5.control.build import (
+        check_parts,
+        load_policy,
+        load_reliability,
+        open_cell,
+    )
     from reconvla_ur5.envs.tasks import load_task
     from reconvla_ur5.files import write_json_atomic
 
-    torch.set_num_threads(1)  # tiny models on shared CPUs: threads contend (docs/conventions.md)
     task = load_task(task_name)
     steps_limit = max_steps or task.max_steps
     # Load everything that can be missing before touching the robot.
     cqr, smd, threshold = load_reliability(cfg)
     policy = load_policy(cfg)
+    if "torch" in sys.modules:  # a torch policy (the ONNX one and CQR need none)
+        sys.modules["torch"].set_num_threads(1)  # tiny models on shared CPUs: threads contend (docs/conventions.md)
     try:
         check_parts(cfg, policy, cqr, smd)
     except ValueError:
@@ -256,7 +261,7 @@ class SignalStop:
         self.signum: int | None = None
 
     def __enter__(self) -> Self:
-        # Imported here: the loop brings torch, which the command's start-up does without.
+        # Imported here: the loop brings the reliability layer, which `--help` does without.
         from reconvla_ur5.control.loop import Interrupted
 
         self._interrupted = Interrupted

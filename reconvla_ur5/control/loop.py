@@ -28,19 +28,36 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable
 
 import numpy as np
-import torch
 
 from reconvla_ur5.control import records as rec
 from reconvla_ur5.control.config import LoopTiming
-from reconvla_ur5.control.operator import Answer, DecisionView, LoopStatus, OperatorChannel, Request
-from reconvla_ur5.control.records import EpisodeResult, EpisodeWriter, StepRecord, aggregate
+from reconvla_ur5.control.operator import (
+    Answer,
+    DecisionView,
+    LoopStatus,
+    OperatorChannel,
+    Request,
+)
+from reconvla_ur5.control.records import (
+    EpisodeResult,
+    EpisodeWriter,
+    StepRecord,
+    aggregate,
+)
 from reconvla_ur5.control.watchdog import Watchdog
-from reconvla_ur5.policy.protocol import Candidates, Observation, Policy, PolicyTimeout
+from reconvla_ur5.conventions import state_from_tcp_pose
+from reconvla_ur5.policy.noise import SeededNoise
+from reconvla_ur5.policy.protocol import (
+    Candidates,
+    Generator,
+    Observation,
+    Policy,
+    PolicyTimeout,
+)
 from reconvla_ur5.reliability.cqr import features
 from reconvla_ur5.reliability.selection import select
 from reconvla_ur5.robot.arm import Arm, RobotFault, RobotState, Sent, ticks_for_step
 from reconvla_ur5.robot.safety import UnsafeCommand
-from reconvla_ur5.conventions import state_from_tcp_pose
 
 if TYPE_CHECKING:
     from reconvla_ur5.reliability.cqr import CQR
@@ -117,7 +134,7 @@ class _Episode:
     and the per-step signals that the result aggregates."""
 
     instruction: str
-    generator: torch.Generator
+    generator: SeededNoise  # the candidates' noise: torch's CPU stream for the seed, without torch
     rng: np.random.Generator
     writer: EpisodeWriter | None
     watchdog: Watchdog
@@ -189,7 +206,7 @@ class ControlLoop:
         return Observation(images, s, instruction, state.timestamp_s, stamps), ages, None
 
     # ---------------------------------------------------------------- Algorithm 1
-    def decide(self, obs: Observation, generator: torch.Generator, rng: np.random.Generator) -> Decision:
+    def decide(self, obs: Observation, generator: Generator, rng: np.random.Generator) -> Decision:
         """Sample K candidate chunks in one call, bound each with CQR, select by mode."""
         rel = self.reliability
         cands = self.policy.sample(obs, rel.k, generator)
@@ -230,7 +247,7 @@ class ControlLoop:
         """Run until ``done()`` is true, ``max_steps`` actions ran, an SMD halt is not resumed,
         or the robot/watchdog ends it. ``meta`` gives task, condition for the result."""
         meta = dict(meta or {})
-        ep = _Episode(instruction, torch.Generator().manual_seed(seed), np.random.default_rng(seed), writer,
+        ep = _Episode(instruction, SeededNoise(seed), np.random.default_rng(seed), writer,
                       Watchdog(self.timing.decision_timeout_s, self._on_watchdog))
         self._watchdog_error = None
         self.operator.set_status(LoopStatus.RUNNING)

@@ -33,15 +33,12 @@ import copy
 import json
 import math
 import os
-import re
 import threading
 import time
 import warnings
-import zlib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -49,112 +46,20 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from reconvla_ur5.conventions import ACTION_DIM, CAMERAS, GRIP_INDEX, STATE_DIM
-from reconvla_ur5.policy.protocol import Candidates, Observation
-
-CONFIG_FILE = "config.json"
-WEIGHTS_FILE = "model.safetensors"
-CHECKPOINT_FORMAT = "reconvla-compact-flow/1"
-
-
-@dataclass(frozen=True)
-class CompactFlowConfig:
-    """Sizes of the compact policy; stored as ``config.json`` next to the weights."""
-
-    cameras: tuple[str, ...] = CAMERAS
-    image_size: int = 64  # encoder input (pixels, square); frames are area-resized to it
-    conv_channels: tuple[int, ...] = (16, 32, 64, 64)  # each conv halves the resolution
-    chunk_size: int = 8
-    width: int = 128  # token width of prefix and expert; also the latent size L
-    expert_layers: int = 3
-    heads: int = 4
-    mlp_ratio: int = 4
-    vocab_buckets: int = 1024  # hashed word vocabulary (bucket 0 is padding)
-    max_words: int = 12
-    num_steps: int = 10  # Euler denoising steps
-    # The demonstrations command the gripper open (0) or closed (1). A raw flow output such
-    # as 0.03 moves the fingers a little, the grip state then looks like "closing" and the
-    # policy closes on nothing (seen on the twin); so grip snaps to 0/1 here. None: clip only.
-    grip_threshold: float | None = 0.5
-    action_dim: int = ACTION_DIM
-    state_dim: int = STATE_DIM
-
-    def __post_init__(self):
-        # Sizes from a checkpoint's config.json: a zero or a string here would only fail later
-        # as a ZeroDivisionError or a shape error deep in the network.
-        sizes = {name: getattr(self, name) for name in ("image_size", "chunk_size", "width", "expert_layers",
-                                                         "heads", "mlp_ratio", "vocab_buckets", "max_words",
-                                                         "num_steps")}
-        sizes.update({f"conv_channels[{i}]": c for i, c in enumerate(self.conv_channels)})
-        for name, value in sizes.items():
-            least = 2 if name == "vocab_buckets" else 1  # bucket 0 pads: words need one more
-            if not (isinstance(value, int) and not isinstance(value, bool) and value >= least):
-                raise ValueError(f"{name}: expected an integer >= {least}, got {value!r}")
-        if (self.action_dim, self.state_dim) != (ACTION_DIM, STATE_DIM):
-            raise ValueError(f"action_dim/state_dim: this application's are {ACTION_DIM}/{STATE_DIM}, "
-                             f"got {self.action_dim}/{self.state_dim}")
-        if self.grip_threshold is not None and not (isinstance(self.grip_threshold, (int, float))
-                                                    and 0.0 < self.grip_threshold < 1.0):
-            raise ValueError(f"grip_threshold: expected null or a number in (0, 1), got {self.grip_threshold!r}")
-        if self.width % self.heads:
-            raise ValueError(f"width {self.width} must be a multiple of heads {self.heads}")
-        if self.image_size % (2 ** len(self.conv_channels)):
-            raise ValueError(f"image_size {self.image_size} must be divisible by "
-                             f"2**len(conv_channels) = {2 ** len(self.conv_channels)}")
-        if not (self.cameras and all(isinstance(c, str) and c for c in self.cameras)):
-            raise ValueError(f"cameras: expected at least one camera name, got {list(self.cameras)!r}")
-
-    @property
-    def tokens_per_camera(self) -> int:
-        side = self.image_size // (2 ** len(self.conv_channels))
-        return side * side
-
-    def to_json(self) -> dict:
-        return {**asdict(self), "cameras": list(self.cameras),
-                "conv_channels": list(self.conv_channels)}
-
-    @classmethod
-    def from_json(cls, data: dict, source: str = "config") -> CompactFlowConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"{source}: unknown field(s) {unknown}; expected some of {sorted(known)}")
-        kwargs = dict(data)
-        for name in ("cameras", "conv_channels"):
-            if name in kwargs:
-                if not isinstance(kwargs[name], list):
-                    raise ValueError(f"{source}: {name}: expected a list, got {kwargs[name]!r}")
-                kwargs[name] = tuple(kwargs[name])
-        try:
-            return cls(**kwargs)
-        except ValueError as err:
-            raise ValueError(f"{source}: {err}") from None
-
-
-# ── Pre-processing shared by training and inference ──────────────────────
-
-
-def resize_frame(frame: np.ndarray, size: int) -> np.ndarray:
-    """Area-resize one ``(H, W, 3)`` uint8 RGB frame to ``(size, size, 3)`` uint8.
-
-    Training data goes through the same function, so training and inference see the
-    same pixels.
-    """
-    if frame.shape[0] == size and frame.shape[1] == size:
-        return np.ascontiguousarray(frame)
-    return cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA)
-
-
-def tokenize_instruction(text: str, buckets: int, max_words: int) -> np.ndarray:
-    """Hash the lower-cased words of ``text`` into ``[1, buckets)``; 0 pads to ``max_words``.
-
-    crc32 is stable across processes (unlike ``hash``), so a checkpoint keeps its meaning.
-    """
-    words = re.findall(r"[a-z0-9]+", text.lower())[:max_words]
-    ids = np.zeros(max_words, dtype=np.int64)
-    for i, word in enumerate(words):
-        ids[i] = 1 + zlib.crc32(word.encode()) % (buckets - 1)
-    return ids
+from reconvla_ur5.conventions import GRIP_INDEX
+from reconvla_ur5.policy.compact_config import (  # noqa: F401  (re-exported: the checkpoint's names)
+    CHECKPOINT_FORMAT,
+    CONFIG_FILE,
+    FAST_ENV,
+    WEIGHTS_FILE,
+    CompactFlowConfig,
+    fast_default,
+    read_config,
+    resize_frame,
+    tokenize_instruction,
+)
+from reconvla_ur5.policy.noise import torch_normal
+from reconvla_ur5.policy.protocol import Candidates, Generator, Observation
 
 
 @dataclass
@@ -419,21 +324,11 @@ class CompactFlowModel(nn.Module):
 # ``RECONVLA_COMPACT_FAST=onnx`` keeps a checkpoint's exported ONNX graphs but never traces
 # (``traced = False``: without an export, the eager modules).
 
-FAST_ENV = "RECONVLA_COMPACT_FAST"
 _MAX_DENOISE_GRAPHS = 8  # one per K; a caller uses a handful (1, 10, 40)
 
 
 class GraphBuildError(RuntimeError):
     """Tracing or freezing an inference graph failed; the policy then samples eagerly."""
-
-
-def fast_default() -> tuple[bool, bool]:
-    """``(fast, traced)`` from ``RECONVLA_COMPACT_FAST``: both on unless it is 0 / false / no /
-    off (both off) or ``onnx`` (traced off)."""
-    value = os.environ.get(FAST_ENV, "1").strip().lower()
-    if value in ("0", "false", "no", "off"):
-        return False, False
-    return True, value != "onnx"
 
 
 class _PrefixGraph(nn.Module):
@@ -627,11 +522,10 @@ class CompactFlowPolicy:
 
     ``CompactFlowPolicy(config)`` builds random weights (identity normalisation);
     ``CompactFlowPolicy.from_checkpoint(folder)`` loads ``config.json`` + ``model.safetensors``.
-    ``fast``: sample through the checkpoint's exported ONNX graphs (``policy.compact_onnx``:
-    ``onnx``, set by ``from_checkpoint`` when the folder has them for its weights), otherwise
-    through traced graphs of the same operations (see "Inference without per-operation overhead"
-    above); None means on unless ``RECONVLA_COMPACT_FAST=0``. The attributes may be switched at
-    any time (``onnx = None``: the traced graphs).
+    ``fast``: sample through traced graphs of the same operations (see "Inference without
+    per-operation overhead" above); None means on unless ``RECONVLA_COMPACT_FAST`` is 0 or
+    ``onnx``. The attribute may be switched at any time. A checkpoint with exported ONNX graphs
+    is served by ``policy.compact_onnx.OnnxCompactPolicy`` instead (``policy.checkpoint.load_compact``).
     """
 
     def __init__(self, config: CompactFlowConfig | None = None,
@@ -650,26 +544,15 @@ class CompactFlowPolicy:
         self.chunk_size, self.cameras = self.config.chunk_size, tuple(self.config.cameras)
         self.latent_dim = self.config.width
         self._word_cache: dict[str, torch.Tensor] = {}
-        # ONNX Runtime sessions of a loaded checkpoint's exported graphs (policy.compact_onnx),
-        # used while the weights are the ones loaded (``_onnx_key``); else the traced graphs.
-        self.onnx = None
-        self._onnx_key: list | None = None
-
-    def __getstate__(self):
-        # A copy's weights are other tensors, which the sessions do not follow: it samples
-        # through traced graphs of its own (built on first use, like any copy's).
-        return {**self.__dict__, "onnx": None, "_onnx_key": None}
 
     # Policy protocol ------------------------------------------------------
 
-    def sample(self, observation: Observation, k: int, generator: torch.Generator) -> Candidates:
+    def sample(self, observation: Observation, k: int, generator: Generator) -> Candidates:
         """Draw ``k`` chunks in one call; the noise ``(k, H, 7)`` comes from ``generator``."""
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"sample: k must be a positive integer, got {k!r}")
         shape = (k, self.config.chunk_size, self.config.action_dim)
-        noise = torch.randn(shape, generator=generator, dtype=torch.float32,
-                            device=generator.device)
-        return self.sample_from_noise(observation, noise)
+        return self.sample_from_noise(observation, torch_normal(generator, shape))
 
     def reset(self) -> None:
         """The compact policy keeps no per-episode state."""
@@ -699,18 +582,7 @@ class CompactFlowPolicy:
             inputs = self.observation_tensors(observation)
             noise = noise.float()
             result = None
-            if (self.fast and self.onnx is not None and noise.device.type == "cpu"
-                    and InferenceGraphs._state_key(self.model) == self._onnx_key):
-                images, words, state = inputs
-                t_in = time.perf_counter()
-                prefix_s, *outputs = self.onnx.run(
-                    tuple(images[c].numpy() for c in self.config.cameras), words.numpy(),
-                    state.numpy(), np.ascontiguousarray(noise.numpy()))
-                t1 = t_in + prefix_s
-                result = DenoiseResult(*map(torch.from_numpy, outputs))
-                actions = self.unnormalize_actions(result.actions)
-            elif (self.fast and self.traced and noise.device.type == "cpu"
-                  and self.graphs.prepare(self.model)):
+            if self.fast and self.traced and noise.device.type == "cpu" and self.graphs.prepare(self.model):
                 try:
                     images, words, state = inputs
                     with torch.inference_mode():
@@ -805,25 +677,7 @@ class CompactFlowPolicy:
                         fast: bool | None = None) -> CompactFlowPolicy:
         """Load a checkpoint folder written by :meth:`save` (``reconvla-ur5 train-policy``)."""
         folder = Path(folder)
-        if not folder.is_dir():
-            raise FileNotFoundError(f"checkpoint folder {folder} does not exist")
-        for name in (CONFIG_FILE, WEIGHTS_FILE):
-            if not (folder / name).is_file():
-                raise FileNotFoundError(f"checkpoint {folder}: missing {name} "
-                                        f"(expected {CONFIG_FILE} + {WEIGHTS_FILE})")
-        cfg_path = folder / CONFIG_FILE
-        try:
-            data = json.loads(cfg_path.read_text())
-        except (ValueError, UnicodeDecodeError, RecursionError) as err:  # ValueError: also a 5000-digit number
-            raise ValueError(f"{cfg_path}: not valid JSON ({err})") from None
-        if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{cfg_path}: field 'format' must be {CHECKPOINT_FORMAT!r}")
-        if not isinstance(data.get("model"), dict):
-            raise ValueError(f"{cfg_path}: field 'model' must be an object of model sizes")
-        try:
-            config = CompactFlowConfig.from_json(data["model"], source=f"{cfg_path} 'model'")
-        except TypeError as err:
-            raise ValueError(f"{cfg_path} 'model': {err}") from None
+        config, cfg_path = read_config(folder), folder / CONFIG_FILE
         weights_path = folder / WEIGHTS_FILE
         try:
             tensors = load_file(str(weights_path))
@@ -867,11 +721,6 @@ class CompactFlowPolicy:
         if result.missing_keys or result.unexpected_keys:
             raise ValueError(f"{weights_path}: does not match {cfg_path} — missing "
                              f"{result.missing_keys[:5]}, unexpected {result.unexpected_keys[:5]}")
-        if policy.fast:
-            from reconvla_ur5.policy.compact_onnx import OnnxSampler
-
-            policy.onnx = OnnxSampler.open(folder)
-            policy._onnx_key = InferenceGraphs._state_key(policy.model)
         return policy
 
 

@@ -14,11 +14,16 @@ checkpoint folder as ``inference_prefix.onnx`` and ``inference_denoise.onnx``, w
 ``export`` (``reconvla-ur5 train-policy`` writes them with every checkpoint; ``reconvla-ur5
 export-policy`` for an existing one). Each records the digest of the weights and model sizes it
 was made from; ``OnnxSampler.open`` uses the files only while that digest matches the folder's
-``model.safetensors`` and ``config.json``, and otherwise says so and leaves the policy on its
-traced graphs. The outputs agree with the eager model within 1e-5 (``tests/policy/
-test_compact_onnx.py``); they are not bit-identical (ORT's kernels round differently).
+``model.safetensors`` and ``config.json``, and otherwise says so (the torch policy, with its
+traced graphs, then serves the folder). The outputs agree with the eager model within 1e-5
+(``tests/policy/test_compact_onnx.py``); they are not bit-identical (ORT's kernels round
+differently).
 
-Exporting needs ``torch`` and ``onnx``; running needs only ``onnxruntime`` and numpy.
+``OnnxCompactPolicy`` is the policy a loop gets for such a checkpoint
+(``policy.checkpoint.load_compact``): the Policy protocol on the two sessions, with the
+pre-processing of ``policy.compact_config`` and the checkpoint's normalisation statistics.
+Exporting needs ``torch`` and ``onnx``; sampling only ``onnxruntime`` and numpy — a ``run``
+on the twin imports no torch (its noise comes from ``policy.noise.SeededNoise``).
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ _DIGEST_KEY, _FORMAT_KEY = "reconvla.weights_digest", "reconvla.format"
 def weights_digest(folder: str | Path) -> str:
     """sha256 over the checkpoint's weights file and its model sizes (canonical JSON): what an
     export was made from. ``num_steps`` is a size but not a weight, hence both."""
-    from reconvla_ur5.policy.compact import CONFIG_FILE, WEIGHTS_FILE
+    from reconvla_ur5.policy.compact_config import CONFIG_FILE, WEIGHTS_FILE
 
     folder = Path(folder)
     model = json.loads((folder / CONFIG_FILE).read_text()).get("model")
@@ -178,7 +183,7 @@ class OnnxSampler:
     @classmethod
     def open(cls, folder: str | Path) -> OnnxSampler | None:
         """The sampler of a checkpoint folder, or None (with a warning when files exist but do
-        not match the weights) — the caller then samples through its traced graphs."""
+        not match the weights) — the caller then loads the torch policy."""
         folder = Path(folder)
         paths = [folder / PREFIX_FILE, folder / DENOISE_FILE]
         if not any(p.is_file() for p in paths):
@@ -190,12 +195,12 @@ class OnnxSampler:
                         for sess in (sampler._prefix, sampler._denoise)]
         except Exception as err:  # ORT's load errors (Fail, InvalidProtobuf, ...) derive from Exception only
             warnings.warn(f"{folder}: the ONNX graphs cannot be loaded ({str(err).splitlines()[0]}); "
-                          f"sampling through the traced graphs — re-export with "
+                          f"sampling through the torch modules — re-export with "
                           f"`reconvla-ur5 export-policy {folder}`", RuntimeWarning, stacklevel=2)
             return None
-        if recorded != [digest, digest]:
+        if recorded != [digest, digest]:  # the weights or sizes changed since the export
             warnings.warn(f"{folder}: the ONNX graphs were exported from other weights or sizes than "
-                          f"model.safetensors / config.json; sampling through the traced graphs — "
+                          f"model.safetensors / config.json; sampling through the torch modules — "
                           f"re-export with `reconvla-ur5 export-policy {folder}`",
                           RuntimeWarning, stacklevel=2)
             return None
@@ -212,3 +217,118 @@ class OnnxSampler:
         feeds = {"noise": noise, **dict(zip(self._kv_names, prefix, strict=True))}
         actions, latents, velocity = self._denoise.run(["actions_norm", "latents", "velocity"], feeds)
         return t1 - t0, actions, latents, velocity
+
+
+class OnnxCompactPolicy:
+    """The compact policy of a checkpoint with exported graphs, sampled by ONNX Runtime;
+    satisfies ``policy.protocol.Policy`` like ``CompactFlowPolicy`` (same inputs, outputs and
+    noise use), without torch.
+
+    ``open(folder)`` → the policy, or None when the folder has no graphs for its weights (with a
+    warning when it has stale or broken ones): the caller then loads ``CompactFlowPolicy``.
+    """
+
+    def __init__(self, folder: Path, config, sampler: OnnxSampler, normalizer: dict[str, np.ndarray]):
+        self.folder, self.config, self.sampler = folder, config, sampler
+        self.chunk_size, self.cameras = config.chunk_size, tuple(config.cameras)
+        self.latent_dim = config.width
+        self.normalizer = normalizer  # state_mean, state_std, action_mean, action_std (float32)
+        self._word_cache: dict[str, np.ndarray] = {}
+
+    @classmethod
+    def open(cls, folder: str | Path) -> OnnxCompactPolicy | None:
+        from safetensors import SafetensorError
+        from safetensors.numpy import load_file
+
+        from reconvla_ur5.policy.compact_config import WEIGHTS_FILE, read_config
+
+        folder = Path(folder)
+        config = read_config(folder)
+        sampler = OnnxSampler.open(folder)
+        if sampler is None:
+            return None
+        try:  # the file the graphs' digest covers: only its statistics are read here
+            tensors = load_file(str(folder / WEIGHTS_FILE))
+        except (SafetensorError, OSError) as err:
+            raise ValueError(f"{folder / WEIGHTS_FILE}: not a readable safetensors file ({err})") from None
+        norm = {k: tensors[f"normalizer.{k}"].astype(np.float32)
+                for k in ("state_mean", "state_std", "action_mean", "action_std")}
+        return cls(folder, config, sampler, norm)
+
+    # Policy protocol ------------------------------------------------------
+
+    def sample(self, observation, k: int, generator):
+        """Draw ``k`` chunks in one call; the noise ``(k, H, 7)`` comes from ``generator`` (a
+        ``policy.noise.SeededNoise`` or a ``torch.Generator``)."""
+        from reconvla_ur5.policy.noise import normal
+
+        if not isinstance(k, int) or k < 1:
+            raise ValueError(f"sample: k must be a positive integer, got {k!r}")
+        return self.sample_from_noise(observation, normal(generator, (k, self.config.chunk_size,
+                                                                      self.config.action_dim)))
+
+    def reset(self) -> None:
+        """No per-episode state."""
+
+    def warm_up(self, k: int) -> None:
+        """One sample of a blank observation: ORT's first run allocates its buffers."""
+        from reconvla_ur5.policy.noise import SeededNoise
+        from reconvla_ur5.policy.protocol import Observation
+
+        c = self.config
+        blank = Observation({cam: np.zeros((c.image_size, c.image_size, 3), np.uint8) for cam in c.cameras},
+                            np.array([0.0] * (c.state_dim - 2) + [1.0, 0.0]), "", 0.0)
+        self.sample(blank, k, SeededNoise(0))
+
+    # ---------------------------------------------------------------------
+
+    def sample_from_noise(self, observation, noise: np.ndarray):
+        """Candidates for given noise ``(K, H, 7)`` (normalised units)."""
+        import time
+
+        from reconvla_ur5.conventions import GRIP_INDEX
+        from reconvla_ur5.policy.compact_config import (
+            resize_frame,
+            tokenize_instruction,
+        )
+        from reconvla_ur5.policy.protocol import Candidates
+
+        c = self.config
+        noise = np.asarray(noise)
+        expected = (c.chunk_size, c.action_dim)
+        if noise.ndim != 3 or tuple(noise.shape[1:]) != expected:
+            raise ValueError(f"noise: expected shape (K, {expected[0]}, {expected[1]}), got {tuple(noise.shape)}")
+        t0 = time.perf_counter()
+        images = []
+        for cam in c.cameras:
+            if cam not in observation.images:
+                raise ValueError(f"observation.images: missing camera {cam!r}; expected cameras "
+                                 f"{list(c.cameras)}, got {sorted(observation.images)}")
+            frame = np.asarray(observation.images[cam])
+            if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+                raise ValueError(f"observation.images[{cam!r}]: expected an (H, W, 3) uint8 RGB "
+                                 f"frame, got shape {frame.shape} dtype {frame.dtype}")
+            images.append(np.ascontiguousarray(resize_frame(frame, c.image_size).transpose(2, 0, 1)[None]))
+        state = np.asarray(observation.state, dtype=np.float64)
+        if state.shape != (c.state_dim,):
+            raise ValueError(f"observation.state: expected shape ({c.state_dim},) "
+                             f"[x, y, z, qx, qy, qz, qw, grip], got {state.shape}")
+        if not np.all(np.isfinite(state)):
+            raise ValueError(f"observation.state: must be finite, got {state.tolist()}")
+        n = self.normalizer
+        state_norm = ((state.astype(np.float32)[None] - n["state_mean"]) / n["state_std"]).astype(np.float32)
+        words = self._word_cache.get(observation.instruction)
+        if words is None:
+            words = self._word_cache[observation.instruction] = tokenize_instruction(
+                observation.instruction, c.vocab_buckets, c.max_words)[None]
+        t_in = time.perf_counter()
+        prefix_s, actions, latents, _ = self.sampler.run(
+            tuple(images), words, state_norm, np.ascontiguousarray(noise, dtype=np.float32))
+        t1 = t_in + prefix_s
+        a = actions * n["action_std"] + n["action_mean"]
+        grip = a[..., GRIP_INDEX]
+        a[..., GRIP_INDEX] = (np.clip(grip, 0.0, 1.0) if c.grip_threshold is None
+                              else (grip > c.grip_threshold).astype(a.dtype))
+        t2 = time.perf_counter()
+        return Candidates(actions=a.astype(np.float32), latents=latents.astype(np.float32),
+                          timings_s={"prefix": t1 - t0, "denoise": t2 - t1, "total": t2 - t0})

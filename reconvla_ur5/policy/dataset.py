@@ -27,7 +27,7 @@ from reconvla_ur5.conventions import (
     STATE_DIM,
     STATE_NAMES,
 )
-from reconvla_ur5.policy.compact import resize_frame
+from reconvla_ur5.policy.compact_config import resize_frame
 
 IMAGE_KEY = "observation.images.{camera}"
 STATE_KEY = "observation.state"

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from reconvla_ur5.conventions import GRIP_INDEX, STATE_DIM
+from reconvla_ur5.policy.noise import torch_normal
 from reconvla_ur5.policy.pi0_arch import build_pi0_policy, read_architecture
 from reconvla_ur5.policy.pi0_io import (
     IO_FILENAME,
@@ -37,7 +38,7 @@ from reconvla_ur5.policy.pi0_io import (
     TOKENIZER_DIRNAME,
     Pi0IOMap,
 )
-from reconvla_ur5.policy.protocol import Candidates, Observation
+from reconvla_ur5.policy.protocol import Candidates, Generator, Observation
 
 PREPROCESSOR_FILE = "policy_preprocessor.json"
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
@@ -88,15 +89,13 @@ class Pi0Adapter:
         self._policy.reset()
 
     @torch.no_grad()
-    def sample(self, observation: Observation, k: int, generator: torch.Generator) -> Candidates:
+    def sample(self, observation: Observation, k: int, generator: Generator) -> Candidates:
         """Draw ``k`` chunks ``(k, H, 7)`` and their z_a ``(k, H, L)`` from one prefix."""
         if not isinstance(k, int | np.integer) or k < 1:
             raise ValueError(f"k must be a positive int, got {k!r}")
         start = time.perf_counter()
         batch = self.prepare(observation)
-        noise = torch.randn((k, self.chunk_size, self._policy.config.max_action_dim),
-                            generator=generator, dtype=torch.float32,
-                            device=generator.device).to(self.device)
+        noise = torch_normal(generator, (k, self.chunk_size, self._policy.config.max_action_dim)).to(self.device)
         prepared = time.perf_counter()
         chunk, z_a, timings = self.denoise(batch, noise)
         post_start = time.perf_counter()

@@ -9,10 +9,18 @@ quaternion sign fixed against the tool-down reference, grip 0 open / 1 closed);
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # torch is not imported at run time: the ONNX path samples without it
+    import torch
+
+    from reconvla_ur5.policy.noise import SeededNoise
+
+    Generator = SeededNoise | torch.Generator
+else:
+    Generator = object  # a policy.noise.SeededNoise (the loop's) or a torch.Generator
 
 
 @dataclass(frozen=True)
@@ -55,8 +63,10 @@ class Policy(Protocol):
     latent_dim: int
     cameras: tuple[str, ...]  # the images every observation must hold
 
-    def sample(self, observation: Observation, k: int, generator: torch.Generator) -> Candidates:
-        """Draw ``k`` chunks in one call; all noise comes from ``generator``."""
+    def sample(self, observation: Observation, k: int, generator: Generator) -> Candidates:
+        """Draw ``k`` chunks in one call; all noise comes from ``generator`` (a
+        ``policy.noise.SeededNoise``, the loop's, or a ``torch.Generator``: the same stream,
+        ``policy.noise.normal`` draws from either)."""
         ...
 
     def reset(self) -> None:

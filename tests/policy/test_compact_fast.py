@@ -22,11 +22,10 @@ CHECKPOINT = REPO_ROOT / "checkpoints" / "sim"
 TOL = 1e-5
 @pytest.fixture(scope="module")
 def pair():
-    """The shipped checkpoint twice: the traced graphs (its ONNX sessions set aside; they are
-    tests/policy/test_compact_onnx.py's) and the eager modules."""
-    fast = CompactFlowPolicy.from_checkpoint(CHECKPOINT, fast=True)
-    fast.onnx = None
-    return fast, CompactFlowPolicy.from_checkpoint(CHECKPOINT, fast=False)
+    """The shipped checkpoint twice: the traced graphs and the eager modules (its ONNX graphs
+    are tests/policy/test_compact_onnx.py's)."""
+    return (CompactFlowPolicy.from_checkpoint(CHECKPOINT, fast=True),
+            CompactFlowPolicy.from_checkpoint(CHECKPOINT, fast=False))
 
 
 def assert_close(a, b, tol=TOL):
@@ -227,13 +226,15 @@ def test_a_failed_trace_falls_back_to_eager_with_a_warning(monkeypatch):
 def test_a_loaded_run_policy_is_warmed_up_for_its_k(tmp_path):
     """A UR5 cell's decision watchdog is 1 s; tracing takes up to ~1.3 s on a loaded machine, so
     `load_policy` builds the configured K's graphs before the first decision. The shipped
-    checkpoint has ONNX graphs and traces nothing; a copy without them is traced at load."""
+    checkpoint has ONNX graphs (no tracing: ONNX Runtime serves it); a copy without them is
+    traced at load."""
     import dataclasses
     import shutil
 
     from reconvla_ur5.control.build import load_policy
     from reconvla_ur5.control.config import load_config
     from reconvla_ur5.policy.compact import CONFIG_FILE, WEIGHTS_FILE
+    from reconvla_ur5.policy.compact_onnx import OnnxCompactPolicy
 
     cfg = load_config()
     bare = tmp_path / "sim"
@@ -244,10 +245,8 @@ def test_a_loaded_run_policy_is_warmed_up_for_its_k(tmp_path):
                       np.array([0.4, 0.1, 0.3, 0.0, 1.0, 0.0, 0.0, 0.0]), "put the wipes near the red cup", 0.0)
     shipped = load_policy(cfg)
     traced = load_policy(dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, checkpoint=bare)))
-    assert shipped.onnx is not None and shipped.graphs.builds == 0
-    assert traced.onnx is None
+    assert isinstance(shipped, OnnxCompactPolicy) and isinstance(traced, CompactFlowPolicy)
     built = traced.graphs.builds
     assert built >= 2 and cfg.reliability.k in traced.graphs._denoise  # the prefix and the K loop
-    for policy in (shipped, traced):
-        policy.sample(obs, cfg.reliability.k, torch.Generator().manual_seed(1))
-    assert traced.graphs.builds == built and shipped.graphs.builds == 0  # the first decision traced nothing
+    traced.sample(obs, cfg.reliability.k, torch.Generator().manual_seed(1))
+    assert traced.graphs.builds == built  # the first decision traced nothing

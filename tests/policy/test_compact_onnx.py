@@ -1,13 +1,12 @@
 """The compact policy's ONNX Runtime path against its eager modules (the reference).
 
 The shipped checkpoint carries its exported graphs; these tests check that they are the shipped
-weights' (a retrain without a re-export fails here), that they sample within the issue's 1e-5
-of the eager model, and that a stale, broken or missing export leaves the policy on its traced
-graphs with a warning and nothing else changed. No timing here (``bench/throughput.py``).
+weights' (a retrain without a re-export fails here), that ``OnnxCompactPolicy`` samples within
+the issue's 1e-5 of the eager model, that ``load_compact`` picks it only for a folder whose
+graphs match its weights (a stale or broken export: a warning and the torch policy), and that it
+samples without importing torch. No timing here (``bench/throughput.py``).
 """
 
-import copy
-import pickle
 import shutil
 import subprocess
 import sys
@@ -20,7 +19,10 @@ from support.compact_inputs import SMALL, observation
 
 from reconvla_ur5.files import REPO_ROOT
 from reconvla_ur5.policy import compact_onnx
+from reconvla_ur5.policy.checkpoint import load_compact
 from reconvla_ur5.policy.compact import CONFIG_FILE, WEIGHTS_FILE, CompactFlowPolicy
+from reconvla_ur5.policy.compact_onnx import OnnxCompactPolicy
+from reconvla_ur5.policy.noise import SeededNoise
 
 CHECKPOINT = REPO_ROOT / "checkpoints" / "sim"
 TOL = compact_onnx.TOLERANCE
@@ -28,9 +30,8 @@ TOL = compact_onnx.TOLERANCE
 
 @pytest.fixture(scope="module")
 def pair():
-    """The shipped checkpoint twice: its ONNX sessions and the eager modules."""
-    return (CompactFlowPolicy.from_checkpoint(CHECKPOINT),
-            CompactFlowPolicy.from_checkpoint(CHECKPOINT, fast=False))
+    """The shipped checkpoint twice: through ONNX Runtime and the eager modules."""
+    return OnnxCompactPolicy.open(CHECKPOINT), CompactFlowPolicy.from_checkpoint(CHECKPOINT, fast=False)
 
 
 def normalised(policy, candidates):
@@ -40,7 +41,10 @@ def normalised(policy, candidates):
     return ((torch.from_numpy(candidates.actions) - n.action_mean) / n.action_std)[..., :6].numpy()
 
 
-def assert_close(policy, a, b):
+EAGER = CompactFlowPolicy.from_checkpoint(CHECKPOINT, fast=False)  # its normaliser for `normalised`
+
+
+def assert_close(a, b, policy=EAGER):
     np.testing.assert_allclose(normalised(policy, a), normalised(policy, b), rtol=0, atol=TOL)
     np.testing.assert_array_equal(a.actions[..., 6], b.actions[..., 6])
     np.testing.assert_allclose(a.latents, b.latents, rtol=0, atol=TOL)
@@ -65,55 +69,48 @@ def test_the_shipped_graphs_are_the_shipped_weights():
 @pytest.mark.parametrize("k", [1, 10, 40])
 def test_onnx_sampling_is_the_eager_model_within_1e5(pair, k):
     fast, eager = pair
-    assert fast.onnx is not None and eager.onnx is None
     for seed in range(3):
         obs = observation(seed, noise_frames=seed == 2)
         a = fast.sample(obs, k, torch.Generator().manual_seed(seed))
         b = eager.sample(obs, k, torch.Generator().manual_seed(seed))
-        assert_close(fast, a, b)
+        assert_close(a, b)
         assert a.actions.shape == (k, 8, 7) and a.latents.shape == (k, 8, fast.latent_dim)
         assert set(a.timings_s) == {"prefix", "denoise", "total"} and a.timings_s["denoise"] > 0
-    assert fast.graphs.builds == 0  # nothing traced: every sample went through ONNX Runtime
+        # the loop's torch-free noise: the same draws, within float rounding
+        c = fast.sample(obs, k, SeededNoise(seed))
+        assert_close(a, c)
 
 
 def test_one_export_serves_every_instruction_and_a_seed_repeats(pair):
     fast, eager = pair
     for text in ("", "go", "Move the red container near the blue bin " * 3):
         obs = observation(4, instruction=text)
-        assert_close(fast, fast.sample(obs, 4, torch.Generator().manual_seed(1)),
+        assert_close(fast.sample(obs, 4, torch.Generator().manual_seed(1)),
                      eager.sample(obs, 4, torch.Generator().manual_seed(1)))
     obs = observation(5)
-    a = fast.sample(obs, 10, torch.Generator().manual_seed(9))
-    b = fast.sample(obs, 10, torch.Generator().manual_seed(9))
+    a = fast.sample(obs, 10, SeededNoise(9))
+    b = fast.sample(obs, 10, SeededNoise(9))
     assert np.array_equal(a.actions, b.actions) and np.array_equal(a.latents, b.latents)
 
 
-def test_changed_weights_leave_the_sessions(pair, tmp_path):
-    fast = CompactFlowPolicy.from_checkpoint(CHECKPOINT)
-    obs = observation(6)
-    with torch.no_grad():
-        fast.model.action_out_proj.bias.add_(0.5)  # the loaded weights, changed in place
-    got = fast.sample(obs, 3, torch.Generator().manual_seed(0))
-    ref = CompactFlowPolicy.from_checkpoint(CHECKPOINT, fast=False)
-    ref.model.load_state_dict(fast.model.state_dict())
-    assert_close(fast, got, ref.sample(obs, 3, torch.Generator().manual_seed(0)))
-    assert fast.graphs.builds == 2  # the traced graphs of the new weights served it
-    old = pair[1].sample(obs, 3, torch.Generator().manual_seed(0))
-    assert np.abs(got.actions - old.actions).max() > 1e-3  # and not the shipped weights' graphs
-
-
-def test_copies_and_pickles_carry_no_sessions(pair):
+def test_bad_input_is_refused_like_the_torch_policy(pair):
     fast, eager = pair
-    obs = observation(7)
-    for clone in (copy.deepcopy(fast), pickle.loads(pickle.dumps(fast))):
-        assert clone.onnx is None
-        assert_close(fast, clone.sample(obs, 3, torch.Generator().manual_seed(2)),
-                     eager.sample(obs, 3, torch.Generator().manual_seed(2)))
-    assert fast.onnx is not None
+    obs = observation(0)
+    for bad, match in ((observation(0, images={"scene": obs.images["scene"]}), "missing camera 'wrist'"),
+                       (observation(0, state=np.zeros(7)), "expected shape \\(8,\\)"),
+                       (observation(0, state=np.full(8, np.nan)), "must be finite"),
+                       (observation(0, images={c: f[..., 0] for c, f in obs.images.items()}), "uint8 RGB")):
+        for policy in pair:
+            with pytest.raises(ValueError, match=match):
+                policy.sample(bad, 2, SeededNoise(0))
+    for policy in pair:
+        with pytest.raises(ValueError, match="k must be a positive integer"):
+            policy.sample(obs, 0, SeededNoise(0))
 
 
-def test_a_stale_or_broken_export_warns_and_samples_traced(tmp_path, pair):
+def test_load_compact_picks_onnx_only_for_matching_graphs(tmp_path, pair):
     _, eager = pair
+    assert isinstance(load_compact(CHECKPOINT), OnnxCompactPolicy)
     obs = observation(8)
     ref = eager.sample(obs, 3, torch.Generator().manual_seed(3))
     stale = bare_copy(tmp_path, "stale")
@@ -124,18 +121,37 @@ def test_a_stale_or_broken_export_warns_and_samples_traced(tmp_path, pair):
     for name in compact_onnx.EXPORT_FILES:  # the shipped weights' graphs beside other weights
         shutil.copy(CHECKPOINT / name, stale / name)
     with pytest.warns(RuntimeWarning, match="exported from other weights.*export-policy"):
-        loaded = CompactFlowPolicy.from_checkpoint(stale)
-    assert loaded.onnx is None and loaded.graphs.builds == 0
+        loaded = load_compact(stale)
+    assert isinstance(loaded, CompactFlowPolicy)
     got = loaded.sample(obs, 3, torch.Generator().manual_seed(3))
-    assert loaded.graphs.builds == 2 and np.abs(got.latents - ref.latents).max() > 1e-3
+    assert np.abs(got.latents - ref.latents).max() > 1e-3  # the new weights, not the stale graphs
 
     broken = bare_copy(tmp_path, "broken")
     for name in compact_onnx.EXPORT_FILES:
         (broken / name).write_bytes(b"not an onnx model")
     with pytest.warns(RuntimeWarning, match="cannot be loaded"):
-        loaded = CompactFlowPolicy.from_checkpoint(broken)
-    assert loaded.onnx is None
+        loaded = load_compact(broken)
+    assert isinstance(loaded, CompactFlowPolicy)
     np.testing.assert_array_equal(loaded.sample(obs, 3, torch.Generator().manual_seed(3)).actions, ref.actions)
+    assert isinstance(load_compact(bare_copy(tmp_path, "bare")), CompactFlowPolicy)
+
+
+def test_the_eager_switch_also_turns_the_onnx_path_off(monkeypatch):
+    monkeypatch.setenv("RECONVLA_COMPACT_FAST", "0")
+    policy = load_compact(CHECKPOINT)
+    assert isinstance(policy, CompactFlowPolicy) and not policy.fast
+    monkeypatch.setenv("RECONVLA_COMPACT_FAST", "onnx")
+    assert isinstance(load_compact(CHECKPOINT), OnnxCompactPolicy)
+
+
+def test_a_run_samples_without_importing_torch(tmp_path):
+    """The point of the torch-free path: `run`'s start-up no longer pays torch's import."""
+    code = ("import sys; from reconvla_ur5.jobs.run import main; rc = main(['--episodes', '1', '--max-steps', '2',"
+            f" '--quiet', '--out', {str(tmp_path / 'out')!r}]); print('torch' in sys.modules); sys.exit(rc)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "False"
+    assert (tmp_path / "out" / "summary.json").is_file()
 
 
 def test_saving_new_weights_removes_the_old_graphs(tmp_path):
@@ -152,13 +168,12 @@ def test_export_of_another_shape_serves_every_k(tmp_path):
     policy.save(tmp_path / "small")
     paths = compact_onnx.export(policy, tmp_path / "small")
     assert [p.name for p in paths] == list(compact_onnx.EXPORT_FILES)
-    loaded = CompactFlowPolicy.from_checkpoint(tmp_path / "small")
-    assert loaded.onnx is not None
+    loaded = load_compact(tmp_path / "small")
+    assert isinstance(loaded, OnnxCompactPolicy)
     obs = observation(9)
     for k in (1, 2, 7):
-        assert_close(loaded, loaded.sample(obs, k, torch.Generator().manual_seed(k)),
-                     policy.sample(obs, k, torch.Generator().manual_seed(k)))
-    assert loaded.graphs.builds == 0
+        assert_close(loaded.sample(obs, k, torch.Generator().manual_seed(k)),
+                     policy.sample(obs, k, torch.Generator().manual_seed(k)), policy)
 
 
 def test_an_export_off_the_model_is_refused_and_removed(tmp_path, monkeypatch):
@@ -183,7 +198,7 @@ def test_export_policy_command(tmp_path):
     done = subprocess.run([*cmd, str(folder)], capture_output=True, text=True, timeout=120, check=False)
     assert done.returncode == 0, done.stderr
     assert "wrote inference_prefix.onnx, inference_denoise.onnx" in done.stdout
-    assert compact_onnx.OnnxSampler.open(folder) is not None
+    assert isinstance(load_compact(folder), OnnxCompactPolicy)
     missing = subprocess.run([*cmd, str(tmp_path / "nothing")], capture_output=True, text=True, timeout=120, check=False)
     assert missing.returncode == 2 and missing.stderr.count("\n") == 1
     assert "does not exist" in missing.stderr

@@ -29,6 +29,7 @@ from reconvla_ur5.control.config import load_config
 from reconvla_ur5.control.episode import run_episodes, run_twin_episode
 from reconvla_ur5.control.records import EVENT_FAULT, EVENT_POLICY_TIMEOUT
 from reconvla_ur5.policy.compact import CompactFlowPolicy
+from reconvla_ur5.policy.noise import SeededNoise
 from reconvla_ur5.policy.protocol import Candidates, Observation, PolicyTimeout
 from reconvla_ur5.policy.remote import wire
 from reconvla_ur5.policy.remote.client import PolicyUnavailable, RemotePolicy, RemotePolicyError
@@ -88,7 +89,8 @@ def observation(seed=0, h=48, w=64):
 
 
 def gen(seed):
-    return torch.Generator().manual_seed(seed)
+    """The loop's generator (a torch.Generator's state crosses the wire as well: the raw messages below)."""
+    return SeededNoise(seed)
 
 
 def assert_same_candidates(remote: Candidates, local: Candidates, latent_steps=1):
@@ -248,7 +250,7 @@ def test_reduced_pi0_served_from_its_folder_decides_like_the_in_process_adapter(
         proc.stop()
     assert remote.actions.shape == (2, adapter.chunk_size, 7) and remote.latents.shape == (2, 2, adapter.latent_dim)
     assert_same_candidates(remote, local, latent_steps=2)
-    assert torch.equal(g_remote.get_state(), g_local.get_state())  # the caller's generator advanced the same way
+    assert g_remote.torch_state() == g_local.torch_state()  # the caller's generator advanced the same way
 
 
 # ---------------------------------------------------------------------------- 3. kill -9 mid-episode
@@ -329,7 +331,7 @@ def test_a_restarted_server_serves_the_next_episode(spare, compact):
         client.reset()  # the next episode's start
         g_remote, g_local = gen(2), gen(2)
         assert_same_candidates(client.sample(observation(1), K, g_remote), compact.sample(observation(1), K, g_local))
-        assert torch.equal(g_remote.get_state(), g_local.get_state())
+        assert g_remote.torch_state() == g_local.torch_state()
 
 
 def test_a_client_idle_across_a_restart_reconnects_at_reset(spare, compact):
@@ -558,10 +560,10 @@ def test_a_policy_that_raises_fails_that_decision_only(cell, compact):
     policy = Scripted(compact, lambda call: "raise" if call == 1 else None)
     with serving(policy, cell) as srv, closing_client("127.0.0.1", srv.port) as client:
         g = gen(1)
-        before = g.get_state()
+        before = g.torch_state()
         with pytest.raises(RemotePolicyError, match="policy raised RuntimeError: scripted failure at call 1"):
             client.sample(observation(), K, g)
-        assert torch.equal(g.get_state(), before)
+        assert g.torch_state() == before
         assert_same_candidates(client.sample(observation(), K, g), compact.sample(observation(), K, gen(1)))
     assert policy.calls == 2
 
@@ -579,12 +581,12 @@ def test_a_late_reply_is_a_timeout_and_never_answers_the_next_call(cell, compact
     policy = Scripted(compact, lambda call: 0.8 if call == 1 else None)
     with serving(policy, cell) as srv, closing_client("127.0.0.1", srv.port, timeout_s=0.4) as client:
         g = gen(1)
-        before = g.get_state()
+        before = g.torch_state()
         t0 = time.monotonic()
         with pytest.raises(PolicyTimeout, match=r"no reply within 0.400 s"):
             client.sample(observation(), K, g)
         assert 0.35 < time.monotonic() - t0 < 0.75
-        assert torch.equal(g.get_state(), before)  # the caller's noise was not consumed
+        assert g.torch_state() == before  # the caller's noise was not consumed
         time.sleep(0.6)  # the late reply (seed 1, observation 0) has arrived by now
         remote = client.sample(observation(1), K, gen(2))
     assert_same_candidates(remote, compact.sample(observation(1), K, gen(2)))

@@ -21,12 +21,24 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import torch
 from websockets.protocol import State
 
 from reconvla_ur5.conventions import ACTION_DIM, STATE_DIM
-from reconvla_ur5.policy.protocol import Candidates, Observation, PolicyTimeout
-from reconvla_ur5.policy.remote.wire import DEFAULT_MAX_MESSAGE_BYTES, PROTOCOL, Metadata, WireError, pack, unpack
+from reconvla_ur5.policy.noise import set_state_bytes, state_bytes
+from reconvla_ur5.policy.protocol import (
+    Candidates,
+    Generator,
+    Observation,
+    PolicyTimeout,
+)
+from reconvla_ur5.policy.remote.wire import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    PROTOCOL,
+    Metadata,
+    WireError,
+    pack,
+    unpack,
+)
 
 BACKOFF_S = (0.05, 0.1, 0.2, 0.5, 1.0)
 
@@ -154,19 +166,19 @@ class RemotePolicy:
         ``connect_timeout_s``: a restarted server may still be loading), reset its policy."""
         self._call({"type": "reset"}, self.connect_timeout_s)
 
-    def sample(self, observation: Observation, k: int, generator: torch.Generator) -> Candidates:
+    def sample(self, observation: Observation, k: int, generator: Generator) -> Candidates:
         obs = {"images": {c: np.ascontiguousarray(observation.images[c], dtype=np.uint8) for c in self.cameras},
                "state": np.asarray(observation.state, dtype=np.float64), "instruction": observation.instruction,
                "stamp_s": float(observation.stamp_s)}
         message = {"type": "sample", "k": int(k), "latent_steps": self.latent_steps, "observation": obs,
-                   "generator_state": generator.get_state().numpy().tobytes()}
+                   "generator_state": state_bytes(generator)}
         reply, wire_s = self._call(message, self.timeout_s)
         t1 = time.perf_counter()
         try:
             actions = np.array(reply["actions"], dtype=np.float32)
             latents = np.array(reply["latents"], dtype=np.float32)
             server_timings = {str(n): float(v) for n, v in reply["timings_s"].items()}
-            state = torch.frombuffer(bytearray(reply["generator_state"]), dtype=torch.uint8)
+            state = bytes(reply["generator_state"])
         except (KeyError, TypeError, ValueError, AttributeError) as err:
             raise RemotePolicyError(f"policy server {self.uri}: malformed candidates ({err})") from None
         h = self.chunk_size
@@ -174,7 +186,10 @@ class RemotePolicy:
             raise RemotePolicyError(f"policy server {self.uri}: candidates of shape {actions.shape} / "
                                     f"{latents.shape}, expected ({k}, {h}, {ACTION_DIM}) / "
                                     f"({k}, {self.latent_steps}, {self.latent_dim})")
-        generator.set_state(state)
+        try:
+            set_state_bytes(generator, state)
+        except ValueError as err:
+            raise RemotePolicyError(f"policy server {self.uri}: malformed generator state ({err})") from None
         timings = {**server_timings, **wire_s,
                    "network": wire_s["round_trip"] - server_timings.get("server_total", 0.0)}
         timings["decode"] += time.perf_counter() - t1

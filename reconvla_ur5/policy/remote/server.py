@@ -18,17 +18,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from reconvla_ur5.access import require_token_for, token_matches
 from reconvla_ur5.conventions import ACTION_DIM, STATE_DIM
+from reconvla_ur5.policy.noise import STATE_BYTES, SeededNoise
 from reconvla_ur5.policy.protocol import Observation
 from reconvla_ur5.policy.remote.wire import (DEFAULT_MAX_MESSAGE_BYTES, PROTOCOL, Metadata, WireError, field, pack,
                                              unpack)
 
 log = logging.getLogger(__name__)
 MAX_K = 256
-GENERATOR_STATE_BYTES = len(torch.Generator().get_state().numpy().tobytes())
+GENERATOR_STATE_BYTES = STATE_BYTES
 
 
 def checkpoint_sha256(folder: Path) -> str:
@@ -166,10 +166,10 @@ class PolicyServer:
         if len(state) != GENERATOR_STATE_BYTES:
             raise WireError(f"sample: generator_state must be {GENERATOR_STATE_BYTES} bytes, got {len(state)}")
         obs = _observation(msg, self.metadata.cameras)
-        generator = torch.Generator()
+        generator = SeededNoise(0)  # the loop's kind, so a remote decision draws what a local one does
         try:
-            generator.set_state(torch.frombuffer(bytearray(state), dtype=torch.uint8))
-        except RuntimeError as err:
+            generator.set_torch_state(state)
+        except ValueError as err:
             raise WireError(f"sample: generator_state is not a torch CPU generator state ({err})") from None
         t1 = time.perf_counter()
         with self._lock:
@@ -178,7 +178,7 @@ class PolicyServer:
         reply = {"type": "candidates", "id": msg.get("id"),
                  "actions": np.asarray(cands.actions, dtype=np.float32),
                  "latents": np.ascontiguousarray(np.asarray(cands.latents, dtype=np.float32)[:, :steps]),
-                 "generator_state": generator.get_state().numpy().tobytes(),
+                 "generator_state": generator.torch_state(),
                  "timings_s": {**{k_: float(v) for k_, v in cands.timings_s.items()}, "server_decode": t1 - t0}}
         t3 = time.perf_counter()
         # server_total ends before the reply's msgpack framing: the client counts that as network
