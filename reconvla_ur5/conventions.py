@@ -30,7 +30,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+from reconvla_ur5.rotations import (
+    compose_rotvec,
+    quat_from_rotvec,
+    rotvec_delta,
+    rotvec_from_quat,
+)
 
 ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "grip")
 STATE_NAMES = ("x", "y", "z", "qx", "qy", "qz", "qw", "grip")
@@ -79,15 +85,14 @@ def state_from_tcp_pose(tcp_pose_base, grip: float, quat_ref_xyzw=TOOL_DOWN_REFE
     grip = float(grip)
     if not np.isfinite(grip):
         raise ValueError(f"grip: expected a finite position in [0, 1] (0 open, 1 closed), got {grip!r}")
-    quat = canonical_quat_xyzw(Rotation.from_rotvec(pose[3:]).as_quat(), quat_ref_xyzw)
+    quat = canonical_quat_xyzw(quat_from_rotvec(pose[3:]), quat_ref_xyzw)
     return np.concatenate([pose[:3], quat, [np.clip(grip, 0.0, 1.0)]]).astype(np.float32)
 
 
 def tcp_pose_from_state(state) -> tuple[np.ndarray, float]:
     """The inverse of :func:`state_from_tcp_pose`: ``(tcp_pose_base (6,), grip)``."""
     s = _finite(state, STATE_DIM, "state", "[x, y, z, qx, qy, qz, qw, grip]")
-    rotvec = Rotation.from_quat(s[3:7]).as_rotvec()
-    return np.concatenate([s[:3], rotvec]), float(s[7])
+    return np.concatenate([s[:3], rotvec_from_quat(s[3:7])]), float(s[7])
 
 
 def action_from_target(tcp_pose_base, target_pose_base, grip: float) -> np.ndarray:
@@ -98,13 +103,12 @@ def action_from_target(tcp_pose_base, target_pose_base, grip: float) -> np.ndarr
     """
     pose = _pose6(tcp_pose_base, "tcp_pose_base")
     target = _pose6(target_pose_base, "target_pose_base")
-    r_delta = Rotation.from_rotvec(target[3:]) * Rotation.from_rotvec(pose[3:]).inv()
-    return np.concatenate([target[:3] - pose[:3], r_delta.as_rotvec(), [float(grip)]]).astype(np.float32)
+    r_delta = rotvec_delta(target[3:], pose[3:])
+    return np.concatenate([target[:3] - pose[:3], r_delta, [float(grip)]]).astype(np.float32)
 
 
 def target_from_action(tcp_pose_base, action) -> tuple[np.ndarray, float]:
     """The commanded ``(target_pose_base (6,), grip)`` of a 7-D action taken at ``tcp_pose_base``."""
     pose = _pose6(tcp_pose_base, "tcp_pose_base")
     a = _finite(action, ACTION_DIM, "action", "[dx, dy, dz, drx, dry, drz, grip]")
-    rot = Rotation.from_rotvec(a[3:6]) * Rotation.from_rotvec(pose[3:])
-    return np.concatenate([pose[:3] + a[:3], rot.as_rotvec()]), float(a[6])
+    return np.concatenate([pose[:3] + a[:3], compose_rotvec(a[3:6], pose[3:])]), float(a[6])

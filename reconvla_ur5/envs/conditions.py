@@ -16,12 +16,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from reconvla_ur5.files import read_toml
 from reconvla_ur5.envs.objects import catalogue_entry, distractor_names, object_spec
 from reconvla_ur5.envs.tasks import (TASKS_DIR, Layout, Task, footprints_clear, goal_xy, rng_for,
                                     segment_distance_m)
+from reconvla_ur5.rotations import euler_xyz_from_quat, matrix_from_quat, quat_from_rotvec
 
 CONDITIONS_PATH = TASKS_DIR / "conditions.toml"
 
@@ -153,7 +153,7 @@ def draw_condition(name: str, seed: int, task: Task, layout: Layout) -> Conditio
     if name == "camera":
         offset = _random_unit(rng) * float(rng.uniform(*p["position_offset_m"]))
         rotvec = _random_unit(rng) * math.radians(float(rng.uniform(*p["rotation_offset_deg"])))
-        euler = Rotation.from_rotvec(rotvec).as_euler("xyz", degrees=True)
+        euler = euler_xyz_from_quat(quat_from_rotvec(rotvec)) * (180.0 / math.pi)
         return ConditionDraw(name, seed, camera_offset_pos_m=tuple(float(v) for v in offset),
                              camera_offset_euler_deg=tuple(float(v) for v in euler))
     if name == "clutter":
@@ -173,7 +173,7 @@ def scene_options(draw: ConditionDraw, base=None):
         u = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
         u /= np.linalg.norm(u)
         axis = math.cos(draw.light_azimuth_rad) * u + math.sin(draw.light_azimuth_rad) * np.cross(d, u)
-        light_dir = tuple(float(v) for v in Rotation.from_rotvec(axis * draw.light_tilt_rad).apply(d))
+        light_dir = tuple(float(v) for v in matrix_from_quat(quat_from_rotvec(axis * draw.light_tilt_rad)) @ d)
     return dataclasses.replace(
         base,
         light_diffuse_scale=float(base.light_diffuse_scale) * draw.light_diffuse_scale,

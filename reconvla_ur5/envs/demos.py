@@ -41,7 +41,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from reconvla_ur5.conventions import CAMERAS, action_from_target
 from reconvla_ur5.envs.expert import ScriptedExpert
@@ -50,6 +49,7 @@ from reconvla_ur5.envs.tasks import Task, rng_for
 from reconvla_ur5.files import write_json_atomic
 from reconvla_ur5.policy.dataset import FPS, ROBOT_TYPE, demo_features, scheduling_kept
 from reconvla_ur5.robot.arm import RobotFault
+from reconvla_ur5.rotations import compose_rotvec
 from reconvla_ur5.twin.constants import HOME_Q_RAD
 
 
@@ -117,8 +117,7 @@ class NoiseProcess:
         executed = np.array(action, dtype=np.float32)
         executed[:3] += self.offset[:3]
         # The target's rotation turned about the base's z: R' = Rz(δ) · R_target.
-        turn = Rotation.from_rotvec([0.0, 0.0, self.offset[3]]) * Rotation.from_rotvec(action[3:6])
-        executed[3:6] = turn.as_rotvec()
+        executed[3:6] = compose_rotvec([0.0, 0.0, self.offset[3]], action[3:6])
         return executed
 
 

@@ -23,12 +23,17 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from reconvla_ur5.envs.objects import catalogue_entry
 from reconvla_ur5.envs.tasks import Pose, Task, goal_xy, segment_distance_m
+from reconvla_ur5.rotations import (
+    matrix_from_quat,
+    quat_from_rotvec,
+    quat_multiply,
+    rotvec_from_quat,
+)
 
-DOWN = Rotation.from_euler("x", math.pi)
+DOWN_XYZW = quat_from_rotvec([math.pi, 0.0, 0.0])  # the gripper pointing down: a half turn about x
 
 
 @dataclass(frozen=True)
@@ -64,9 +69,10 @@ class PrivilegedState:
     objects: dict[str, Pose] = field(default_factory=dict)
 
 
-def yaw_of(rot: Rotation) -> float:
-    """Heading of the gripper's closing axis (gripper x) on the table plane."""
-    x_axis = rot.as_matrix()[:, 0]
+def yaw_of(rotvec) -> float:
+    """Heading of the gripper's closing axis (gripper x) on the table plane, of a TCP
+    orientation given as a rotation vector."""
+    x_axis = matrix_from_quat(quat_from_rotvec(rotvec))[:, 0]
     return math.atan2(x_axis[1], x_axis[0])
 
 
@@ -77,8 +83,8 @@ def object_yaw(quat_wxyz) -> float:
 
 def pose_from(pos, yaw: float) -> np.ndarray:
     """A gripper-down TCP pose ``[x, y, z, rx, ry, rz]`` at ``pos`` with heading ``yaw``."""
-    rot = Rotation.from_euler("z", yaw) * DOWN
-    return np.concatenate([np.asarray(pos, dtype=float), rot.as_rotvec()])
+    turn = [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]  # about the base's z
+    return np.concatenate([np.asarray(pos, dtype=float), rotvec_from_quat(quat_multiply(turn, DOWN_XYZW))])
 
 
 def nearest_equivalent(angle: float, reference: float, period: float) -> float:
@@ -105,7 +111,7 @@ class ScriptedExpert:
                   if n in self.task.objects}
         self.goal = goal_xy(self.task, layout)
         self.cmd_pos = np.array(state.tcp_pose_base[:3], dtype=float)
-        self.cmd_yaw = yaw_of(Rotation.from_rotvec(state.tcp_pose_base[3:]))
+        self.cmd_yaw = yaw_of(state.tcp_pose_base[3:])
         self.speed = 0.0          # fraction of full speed on the current segment
         self.grip_cmd = 0.0
         self.regrasps = 0

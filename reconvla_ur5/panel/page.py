@@ -25,7 +25,6 @@ import time
 from collections import deque
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from reconvla_ur5.conventions import CAMERAS
 from reconvla_ur5.control.operator import LoopStatus
@@ -34,6 +33,7 @@ from reconvla_ur5.panel.feed import candidate_paths, series
 from reconvla_ur5.panel.twin_scene import TwinNodes
 from reconvla_ur5.access import token_matches
 from reconvla_ur5.robot import interface as ur
+from reconvla_ur5.rotations import quat_from_rotvec
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +76,7 @@ def run_page(options: p.PageOptions, snapshots, commands) -> None:
 
 
 def _wxyz(rotvec) -> np.ndarray:
-    x, y, z, w = Rotation.from_rotvec(np.asarray(rotvec, dtype=float)).as_quat()
+    x, y, z, w = quat_from_rotvec(rotvec)
     return np.array([w, x, y, z])
 
 

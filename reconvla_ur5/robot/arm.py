@@ -26,13 +26,13 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from reconvla_ur5.conventions import ACTION_DIM, target_from_action
 from reconvla_ur5.robot import ur5
 from reconvla_ur5.robot.interface import SAFETY_MODE_NAMES, Backend
 from reconvla_ur5.robot.robotiq import GripperError
 from reconvla_ur5.robot.safety import SafetyLayer, SafetyVerdict, UnsafeCommand, check_sendable
+from reconvla_ur5.rotations import slerp_rotvec
 
 GRIP_COUNTS = 255  # Robotiq positions 0..255 (0 open); grip in [0, 1] maps to round(255·grip)
 CONTROLLER_LOST = "lost the connection to the controller"
@@ -301,7 +301,7 @@ class Arm:
         :meth:`interrupt` the stream ends at its next period with ``servoStop``."""
         cfg = self.servo
         alphas = np.arange(1, ticks + 1) / ticks
-        rots = Slerp([0.0, 1.0], Rotation.from_rotvec([start_pose[3:], target_pose[3:]]))(alphas).as_rotvec()
+        rots = slerp_rotvec(start_pose[3:], target_pose[3:], alphas)
         poses = np.concatenate([start_pose[:3] + alphas[:, None] * (target_pose[:3] - start_pose[:3]), rots], axis=1)
         params = (cfg.speed, cfg.acceleration, cfg.period_s, cfg.lookahead_s, cfg.gain)
         periods = []

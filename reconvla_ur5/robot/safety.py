@@ -23,10 +23,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from reconvla_ur5.robot.interface import SERVO_GAIN_RANGE, SERVO_LOOKAHEAD_RANGE
 from reconvla_ur5.robot.kinematics import Kinematics
+from reconvla_ur5.rotations import compose_rotvec, rotvec_delta
 
 MODES = ("enforce", "observe")
 SAFE, WARNING, FAILURE = "safe", "warning", "failure"
@@ -163,11 +163,10 @@ class SafetyLayer:
         if norm > cfg.max_step_m:
             target[:3] = current[:3] + step * (cfg.max_step_m / norm)
             notes.append(f"step {norm:.3f} m clamped to {cfg.max_step_m} m")
-        r_cur = Rotation.from_rotvec(current[3:])
-        d_rot = (Rotation.from_rotvec(target[3:]) * r_cur.inv()).as_rotvec()
+        d_rot = rotvec_delta(target[3:], current[3:])
         angle = float(np.linalg.norm(d_rot))
         if angle > cfg.max_step_rad:
-            target[3:] = (Rotation.from_rotvec(d_rot * (cfg.max_step_rad / angle)) * r_cur).as_rotvec()
+            target[3:] = compose_rotvec(d_rot * (cfg.max_step_rad / angle), current[3:])
             notes.append(f"rotation {angle:.3f} rad clamped to {cfg.max_step_rad} rad")
         boxed = np.clip(target[:3], cfg.workspace_min_m, cfg.workspace_max_m)
         if not np.array_equal(boxed, target[:3]):

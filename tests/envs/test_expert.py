@@ -7,7 +7,6 @@ from reconvla_ur5.conventions import action_from_target
 from reconvla_ur5.envs import tasks as T
 from reconvla_ur5.envs.expert import ScriptedExpert, yaw_of
 from reconvla_ur5.envs.demos import run_expert_episode
-from scipy.spatial.transform import Rotation
 
 
 @pytest.mark.parametrize("name", T.demonstrated_task_names())
@@ -61,7 +60,7 @@ def test_expert_turns_the_fingers_across_a_box(env):
     _, quat = env.object_poses()["tissue_box"]
     w, x, y, z = quat
     box_long_axis = np.array([1 - 2 * (y * y + z * z), 2 * (x * y + w * z)])
-    heading = yaw_of(Rotation.from_rotvec(obs.robot.tcp_pose_base[3:]))
+    heading = yaw_of(obs.robot.tcp_pose_base[3:])
     closing = np.array([np.cos(heading), np.sin(heading)])
     assert abs(np.dot(closing, box_long_axis)) < 0.05     # closing across the box, not along it
 

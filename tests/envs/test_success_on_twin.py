@@ -4,7 +4,6 @@ loop (``run_twin_episode``) ends an episode on it and says which rule failed."""
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from reconvla_ur5.control.config import load_config
 from reconvla_ur5.control.episode import run_twin_episode
@@ -65,7 +64,7 @@ def move_tcp(env, obs, pos, yaw, step_m=0.02, grip=0.0):
 
 def test_sweeping_the_gripper_through_the_reference_is_a_collision(env):
     obs = env.reset("wipes_near_red_cup", "standard", seed=0, render=False)
-    yaw = yaw_of(Rotation.from_rotvec(obs.robot.tcp_pose_base[3:]))
+    yaw = yaw_of(obs.robot.tcp_pose_base[3:])
     cup = env.object_poses()["red_cup"][0]
     wipes = env.object_poses()["wipes_bottle"][0]
     away = (cup - wipes)[:2] / np.linalg.norm((cup - wipes)[:2])
@@ -88,7 +87,7 @@ def test_fingertips_on_the_table_are_a_collision():
     env = TaskEnv(load_config().replace("safety", mode="observe"))
     try:
         obs = env.reset("yellow_box_between_cubes", "standard", seed=0, render=False)
-        yaw = yaw_of(Rotation.from_rotvec(obs.robot.tcp_pose_base[3:]))
+        yaw = yaw_of(obs.robot.tcp_pose_base[3:])
         obs = move_tcp(env, obs, [0.35, 0.0, 0.05], yaw, 0.04)
         for _ in range(3):
             obs = move_tcp(env, obs, [0.35, 0.0, -0.002], yaw, 0.01)

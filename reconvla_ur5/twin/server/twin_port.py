@@ -14,9 +14,9 @@ import math
 import time
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from reconvla_ur5.robot.interface import RUNTIME_STATE_PLAYING
+from reconvla_ur5.rotations import rotvec_delta
 
 ZERO6 = [0.0] * 6
 # A synchronous move is "done" once the trajectory has ended and the arm has settled, or
@@ -137,14 +137,13 @@ class TwinPort:
         """(6, 6) TCP Jacobian in the base frame by finite differences of the twin's FK."""
         q = np.asarray(q, float)
         p0 = np.asarray(self.forward_kinematics(list(q), None))
-        r0 = Rotation.from_rotvec(p0[3:])
         jac = np.zeros((6, 6))
         for j in range(6):
             dq = q.copy()
             dq[j] += FD_STEP_RAD
             p1 = np.asarray(self.forward_kinematics(list(dq), None))
             jac[:3, j] = (p1[:3] - p0[:3]) / FD_STEP_RAD
-            jac[3:, j] = (Rotation.from_rotvec(p1[3:]) * r0.inv()).as_rotvec() / FD_STEP_RAD
+            jac[3:, j] = rotvec_delta(p1[3:], p0[3:]) / FD_STEP_RAD
         return jac
 
     def stop(self, kind: str, deceleration: float) -> bool:
