@@ -2,7 +2,9 @@
 
 ``μ`` and the unbiased covariance ``Σ`` (N − 1) come from expert states; distances are
 ``D_M(s) = sqrt((s − μ)ᵀ (Σ + λI)⁻¹ (s − μ))``, computed as ``||L⁻¹(s − μ)||₂`` with the
-Cholesky factor ``Σ + λI = L Lᵀ`` and a triangular solve (no explicit inverse).
+Cholesky factor ``Σ + λI = L Lᵀ`` and a triangular solve (no explicit inverse): forward
+substitution in numpy, for d = 8 within microseconds of LAPACK's, which keeps the import of
+``scipy.linalg`` (~0.1 s) out of ``run``'s start-up.
 
 The state of this application is 8-D ``[x, y, z, qx, qy, qz, qw, grip]`` (TCP position in m,
 base frame; a unit quaternion with the sign rule of ``reconvla_ur5.conventions``; grip in
@@ -19,7 +21,6 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg import solve_triangular
 
 from ._checks import boolean_vector, finite_matrix, finite_vector, probability
 from ._io import expect_array, load_artifact, save_artifact
@@ -86,8 +87,7 @@ class SMD:
 
     def score(self, S) -> np.ndarray:
         """Mahalanobis distances of states ``S`` (n, d) → (n,)."""
-        y = solve_triangular(self.chol, (self._states(S) - self.mean).T, lower=True,
-                             check_finite=False)
+        y = _solve_lower(self.chol, (self._states(S) - self.mean).T)
         return np.sqrt(np.einsum("ij,ij->j", y, y))
 
     def distance(self, s) -> float:
@@ -98,7 +98,7 @@ class SMD:
                              f"got {v.shape}")
         if not np.isfinite(v).all():
             raise ValueError(f"state has NaN or infinite components: {v.tolist()}")
-        y = solve_triangular(self.chol, v - self.mean, lower=True, check_finite=False)
+        y = _solve_lower(self.chol, v - self.mean)
         return float(np.sqrt(y @ y))
 
     def flag(self, S) -> np.ndarray:
@@ -152,6 +152,14 @@ class SMD:
         smd = cls(mean, chol, ridge, n_fit, thr, info)
         smd._source = f"the SMD loaded from {Path(folder)}"
         return smd
+
+
+def _solve_lower(chol: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``L⁻¹ b`` for the lower-triangular ``chol`` and ``b`` (d,) or (d, n), row by row."""
+    y = np.empty_like(b)
+    for i in range(chol.shape[0]):
+        y[i] = (b[i] - chol[i, :i] @ y[:i]) / chol[i, i]
+    return y
 
 
 def _singular(cov: np.ndarray) -> str | None:

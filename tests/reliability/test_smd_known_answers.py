@@ -44,6 +44,23 @@ def test_a_model_with_known_parameters_matches_scipy_exactly():
     np.testing.assert_allclose([smd.distance(p) for p in probe], expect, rtol=1e-9)
 
 
+def test_distances_match_scipys_triangular_solve_on_ill_conditioned_factors():
+    """The forward substitution against LAPACK's (scipy.linalg.solve_triangular) where the
+    scales of the components differ by up to 1e6, as position, quaternion and grip can."""
+    from scipy.linalg import solve_triangular
+
+    rng = np.random.default_rng(5)
+    for width in (1, 3, 8):
+        a = rng.standard_normal((width, width)) * 10 ** rng.uniform(-5, 1, width)
+        smd = SMD(rng.standard_normal(width), np.linalg.cholesky(a @ a.T + 1e-10 * np.eye(width)), 1e-10, 50)
+        probe = smd.mean + rng.standard_normal((200, width)) @ smd.chol.T * 3
+        y = solve_triangular(smd.chol, (probe - smd.mean).T, lower=True)
+        expect = np.sqrt(np.sum(y * y, axis=0))
+        # Both solves are backward stable: they differ by rounding, up to cond(L)·ε ≈ 1e-10 here.
+        np.testing.assert_allclose(smd.score(probe), expect, rtol=1e-10)
+        np.testing.assert_allclose([smd.distance(p) for p in probe[:20]], expect[:20], rtol=1e-10)
+
+
 def test_hand_worked_1d_models():
     smd = SMD.fit(LINE, ridge=0.0)
     np.testing.assert_allclose(smd.score([[2.0], [-3.0], [0.0]]), [2.0, 3.0, 0.0], rtol=1e-12)
