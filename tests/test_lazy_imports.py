@@ -27,13 +27,15 @@ def test_importing_leaves_the_heavy_dependencies_unloaded(code):
     assert out.split() == [], f"{code!r} imported {out.split()}"
 
 
-def test_a_run_imports_no_scipy(tmp_path):
+def test_a_run_imports_no_scipy_and_no_torch(tmp_path):
     """scipy.spatial (rotations) and scipy.linalg (SMD's triangular solve) were a third of a
-    second of ``run``'s start-up: a whole episode, every import it makes listed by
-    ``-X importtime``, needs neither."""
+    second of ``run``'s start-up, torch (CQR, the noise generator, the policy) 1.5–2 s: a whole
+    episode on the twin, every import it makes listed by ``-X importtime``, needs none of them
+    (the ONNX policy, CQR's numpy forward pass, ``SeededNoise``)."""
     cmd = [sys.executable, "-X", "importtime", "-m", "reconvla_ur5.cli", "run", "--episodes", "1",
            "--max-steps", "1", "--quiet", "--out", str(tmp_path / "run")]
     err = subprocess.run(cmd, capture_output=True, text=True, check=True).stderr
     imported = [line.rsplit("|", 1)[1].strip() for line in err.splitlines() if line.startswith("import time:")]
     assert "reconvla_ur5.reliability.smd" in imported and "reconvla_ur5.robot.arm" in imported
-    assert [m for m in imported if m.split(".")[0] == "scipy"] == []
+    assert "reconvla_ur5.policy.compact_onnx" in imported and "onnxruntime" in imported
+    assert [m for m in imported if m.split(".")[0] in ("scipy", "torch")] == []

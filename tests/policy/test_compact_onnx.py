@@ -3,8 +3,8 @@
 The shipped checkpoint carries its exported graphs; these tests check that they are the shipped
 weights' (a retrain without a re-export fails here), that ``OnnxCompactPolicy`` samples within
 the issue's 1e-5 of the eager model, that ``load_compact`` picks it only for a folder whose
-graphs match its weights (a stale or broken export: a warning and the torch policy), and that it
-samples without importing torch. No timing here (``bench/throughput.py``).
+graphs match its weights (a stale or broken export: a warning and the torch policy); that a run
+through it imports no torch is tests/test_lazy_imports.py's. No timing here (``bench/throughput.py``).
 """
 
 import shutil
@@ -142,16 +142,6 @@ def test_the_eager_switch_also_turns_the_onnx_path_off(monkeypatch):
     assert isinstance(policy, CompactFlowPolicy) and not policy.fast
     monkeypatch.setenv("RECONVLA_COMPACT_FAST", "onnx")
     assert isinstance(load_compact(CHECKPOINT), OnnxCompactPolicy)
-
-
-def test_a_run_samples_without_importing_torch(tmp_path):
-    """The point of the torch-free path: `run`'s start-up no longer pays torch's import."""
-    code = ("import sys; from reconvla_ur5.jobs.run import main; rc = main(['--episodes', '1', '--max-steps', '2',"
-            f" '--quiet', '--out', {str(tmp_path / 'out')!r}]); print('torch' in sys.modules); sys.exit(rc)")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180, check=False)
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert done.stdout.strip().splitlines()[-1] == "False"
-    assert (tmp_path / "out" / "summary.json").is_file()
 
 
 def test_saving_new_weights_removes_the_old_graphs(tmp_path):
