@@ -469,8 +469,9 @@ def meaning(summaries: dict[str, dict], config) -> list[str]:
             + ", ".join(f"{r['onnx'][k]:.2f}× the eager call at K = {k}" for k in sorted(r["onnx"]))
             + "; the traced graphs at " + ", ".join(f"{r['traced'][k]:.2f}×" for k in sorted(r["traced"]))
             + f". The ONNX path's z_a stays within {worst:.1e} of the eager model's (the issue's bound: 1e-5); "
-            "it runs ORT's basic graph optimisations only, because its fused layer-norm / GELU / attention "
-            "kernels drifted to 1.7e-5 over the ten Euler steps at the same speed. Both fast paths remove "
+            "it runs ORT's basic graph optimisations only (the extended and full levels' fused layer-norm / "
+            "attention kernels drifted up to 1.7e-5 over the ten Euler steps, at no gain in speed), on graphs "
+            "exported at opset 20, whose Gelu is one operator (opset 17 spelt it in five). Both fast paths remove "
             "per-operation overhead (Python, dispatch, the per-step time embedding, the K-fold expanded "
             "prefix); what is left is the arithmetic.")
         if AIM_K in r["onnx"]:

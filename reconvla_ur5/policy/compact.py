@@ -379,6 +379,9 @@ class _EulerLoop(nn.Module):
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         h, w, heads = self.chunk, self.width, self.heads
         hd, a_dim = w // heads, noise.shape[-1]
+        # SDPA's own default, 1/sqrt(head_dim), as a constant: an export then folds it instead of
+        # computing it from the tensors' shapes in every attention.
+        scale = 1.0 / math.sqrt(hd)
         kv, mask = prefix[:-1], prefix[-1]
         x = z = v = noise
         for step in range(self.steps):
@@ -390,11 +393,11 @@ class _EulerLoop(nn.Module):
                 y = layer.norm_self(hid)
                 q = layer.self_attn.q(y).view(-1, h, heads, hd).transpose(1, 2)
                 key, val = layer.self_attn.kv(y).view(-1, h, 2, heads, hd).permute(2, 0, 3, 1, 4)
-                y = F.scaled_dot_product_attention(q, key, val).transpose(1, 2).reshape(-1, w)
+                y = F.scaled_dot_product_attention(q, key, val, scale=scale).transpose(1, 2).reshape(-1, w)
                 hid = hid + layer.self_attn.out(y)
                 # All K·H action tokens attend to the one shared prefix: a batch-1 attention.
                 q = layer.cross_attn.q(layer.norm_cross(hid)).view(1, -1, heads, hd).transpose(1, 2)
-                y = F.scaled_dot_product_attention(q, kv[2 * i], kv[2 * i + 1], attn_mask=mask)
+                y = F.scaled_dot_product_attention(q, kv[2 * i], kv[2 * i + 1], attn_mask=mask, scale=scale)
                 hid = hid + layer.cross_attn.out(y.transpose(1, 2).reshape(-1, w))
                 hid = hid + layer.mlp(layer.norm_mlp(hid))
             z = self.final_norm(hid)

@@ -39,7 +39,7 @@ import numpy as np
 PREFIX_FILE, DENOISE_FILE = "inference_prefix.onnx", "inference_denoise.onnx"
 EXPORT_FILES = (PREFIX_FILE, DENOISE_FILE)
 EXPORT_FORMAT = "reconvla-compact-onnx/1"
-OPSET = 17
+OPSET = 20  # the first with a Gelu operator: one kernel where 17 spelled it out in five nodes
 TOLERANCE = 1e-5  # largest difference from the eager model (normalised actions, z_a) an export may have
 _DIGEST_KEY, _FORMAT_KEY = "reconvla.weights_digest", "reconvla.format"
 
