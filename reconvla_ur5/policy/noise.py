@@ -133,7 +133,7 @@ def normal(generator, shape) -> np.ndarray:
     what a policy draws its candidates' noise with."""
     if isinstance(generator, SeededNoise):
         return generator.normal(shape)
-    return torch_normal(generator, shape).numpy()
+    return torch_normal(generator, shape).cpu().numpy()
 
 
 def torch_normal(generator, shape):
