@@ -53,7 +53,9 @@ from reconvla_ur5.policy.compact_config import (  # noqa: F401  (re-exported: th
     FAST_ENV,
     WEIGHTS_FILE,
     CompactFlowConfig,
+    check_noise_shape,
     fast_default,
+    observation_arrays,
     read_config,
     resize_frame,
     tokenize_instruction,
@@ -573,10 +575,7 @@ class CompactFlowPolicy:
 
     def sample_from_noise(self, observation: Observation, noise: torch.Tensor) -> Candidates:
         """Candidates for given noise ``(K, H, 7)`` (normalised units): one prefix, K chunks."""
-        expected = (self.config.chunk_size, self.config.action_dim)
-        if noise.ndim != 3 or tuple(noise.shape[1:]) != expected:
-            raise ValueError(f"noise: expected shape (K, {expected[0]}, {expected[1]}), "
-                             f"got {tuple(noise.shape)}")
+        check_noise_shape(self.config, tuple(noise.shape))
         previous_threads = torch.get_num_threads()
         if self.num_threads is not None and self.num_threads != previous_threads:
             torch.set_num_threads(self.num_threads)
@@ -614,23 +613,8 @@ class CompactFlowPolicy:
 
     def observation_tensors(self, observation: Observation):
         """Validate one observation and turn it into batch-1 model inputs."""
-        images = {}
-        for cam in self.config.cameras:
-            if cam not in observation.images:
-                raise ValueError(f"observation.images: missing camera {cam!r}; expected cameras "
-                                 f"{list(self.config.cameras)}, got {sorted(observation.images)}")
-            frame = np.asarray(observation.images[cam])
-            if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
-                raise ValueError(f"observation.images[{cam!r}]: expected an (H, W, 3) uint8 RGB "
-                                 f"frame, got shape {frame.shape} dtype {frame.dtype}")
-            small = resize_frame(frame, self.config.image_size)
-            images[cam] = torch.from_numpy(small).permute(2, 0, 1)[None]
-        state = np.asarray(observation.state, dtype=np.float64)
-        if state.shape != (self.config.state_dim,):
-            raise ValueError(f"observation.state: expected shape ({self.config.state_dim},) "
-                             f"[x, y, z, qx, qy, qz, qw, grip], got {state.shape}")
-        if not np.all(np.isfinite(state)):
-            raise ValueError(f"observation.state: must be finite, got {state.tolist()}")
+        frames, state = observation_arrays(self.config, observation)
+        images = {cam: torch.from_numpy(small).permute(2, 0, 1)[None] for cam, small in frames.items()}
         state_t = torch.from_numpy(state).float()[None]
         state_norm = (state_t - self.normalizer.state_mean) / self.normalizer.state_std
         return images, self.words(observation.instruction), state_norm

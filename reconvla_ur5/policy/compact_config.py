@@ -109,6 +109,34 @@ def resize_frame(frame: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA)
 
 
+def observation_arrays(config: CompactFlowConfig, observation) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """One observation checked and resized for the encoder: each camera's ``(S, S, 3)`` uint8
+    frame and the 8-D state (float64); a ``ValueError`` naming the bad field otherwise."""
+    frames = {}
+    for cam in config.cameras:
+        if cam not in observation.images:
+            raise ValueError(f"observation.images: missing camera {cam!r}; expected cameras "
+                             f"{list(config.cameras)}, got {sorted(observation.images)}")
+        frame = np.asarray(observation.images[cam])
+        if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+            raise ValueError(f"observation.images[{cam!r}]: expected an (H, W, 3) uint8 RGB "
+                             f"frame, got shape {frame.shape} dtype {frame.dtype}")
+        frames[cam] = resize_frame(frame, config.image_size)
+    state = np.asarray(observation.state, dtype=np.float64)
+    if state.shape != (config.state_dim,):
+        raise ValueError(f"observation.state: expected shape ({config.state_dim},) "
+                         f"[x, y, z, qx, qy, qz, qw, grip], got {state.shape}")
+    if not np.all(np.isfinite(state)):
+        raise ValueError(f"observation.state: must be finite, got {state.tolist()}")
+    return frames, state
+
+
+def check_noise_shape(config: CompactFlowConfig, shape: tuple[int, ...]) -> None:
+    expected = (config.chunk_size, config.action_dim)
+    if len(shape) != 3 or tuple(shape[1:]) != expected:
+        raise ValueError(f"noise: expected shape (K, {expected[0]}, {expected[1]}), got {tuple(shape)}")
+
+
 def tokenize_instruction(text: str, buckets: int, max_words: int) -> np.ndarray:
     """Hash the lower-cased words of ``text`` into ``[1, buckets)``; 0 pads to ``max_words``.
 

@@ -288,33 +288,18 @@ class OnnxCompactPolicy:
 
         from reconvla_ur5.conventions import GRIP_INDEX
         from reconvla_ur5.policy.compact_config import (
-            resize_frame,
+            check_noise_shape,
+            observation_arrays,
             tokenize_instruction,
         )
         from reconvla_ur5.policy.protocol import Candidates
 
         c = self.config
         noise = np.asarray(noise)
-        expected = (c.chunk_size, c.action_dim)
-        if noise.ndim != 3 or tuple(noise.shape[1:]) != expected:
-            raise ValueError(f"noise: expected shape (K, {expected[0]}, {expected[1]}), got {tuple(noise.shape)}")
+        check_noise_shape(c, noise.shape)
         t0 = time.perf_counter()
-        images = []
-        for cam in c.cameras:
-            if cam not in observation.images:
-                raise ValueError(f"observation.images: missing camera {cam!r}; expected cameras "
-                                 f"{list(c.cameras)}, got {sorted(observation.images)}")
-            frame = np.asarray(observation.images[cam])
-            if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
-                raise ValueError(f"observation.images[{cam!r}]: expected an (H, W, 3) uint8 RGB "
-                                 f"frame, got shape {frame.shape} dtype {frame.dtype}")
-            images.append(np.ascontiguousarray(resize_frame(frame, c.image_size).transpose(2, 0, 1)[None]))
-        state = np.asarray(observation.state, dtype=np.float64)
-        if state.shape != (c.state_dim,):
-            raise ValueError(f"observation.state: expected shape ({c.state_dim},) "
-                             f"[x, y, z, qx, qy, qz, qw, grip], got {state.shape}")
-        if not np.all(np.isfinite(state)):
-            raise ValueError(f"observation.state: must be finite, got {state.tolist()}")
+        frames, state = observation_arrays(c, observation)
+        images = [np.ascontiguousarray(frames[cam].transpose(2, 0, 1)[None]) for cam in c.cameras]
         n = self.normalizer
         state_norm = ((state.astype(np.float32)[None] - n["state_mean"]) / n["state_std"]).astype(np.float32)
         words = self._word_cache.get(observation.instruction)

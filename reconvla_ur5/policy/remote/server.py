@@ -23,8 +23,15 @@ from reconvla_ur5.access import require_token_for, token_matches
 from reconvla_ur5.conventions import ACTION_DIM, STATE_DIM
 from reconvla_ur5.policy.noise import STATE_BYTES, SeededNoise
 from reconvla_ur5.policy.protocol import Observation
-from reconvla_ur5.policy.remote.wire import (DEFAULT_MAX_MESSAGE_BYTES, PROTOCOL, Metadata, WireError, field, pack,
-                                             unpack)
+from reconvla_ur5.policy.remote.wire import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    PROTOCOL,
+    Metadata,
+    WireError,
+    field,
+    pack,
+    unpack,
+)
 
 log = logging.getLogger(__name__)
 MAX_K = 256
