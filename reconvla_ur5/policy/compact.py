@@ -14,7 +14,7 @@ Shape (π0 in miniature):
 - **Sampling**: π0's Euler scheme, ``num_steps`` steps with ``dt = -1/N`` from ``t = 1``
   (Gaussian noise) to ``t = 0``; ``x_{t+dt} = x_t + dt·v_t``. ``z_a`` is the input of
   ``action_out_proj`` at the last step. K candidates share one prefix; only the denoising
-  is batched over K, with the noise drawn from the caller's ``torch.Generator``.
+  is batched over K, with the noise drawn from the caller's generator (``policy.noise``).
 - **Training target** (π0): ``x_t = t·ε + (1−t)·a``, ``u_t = ε − a``, MSE on ``v_t − u_t``.
 
 Sampling runs this maths through a loaded checkpoint's exported ONNX graphs in ONNX Runtime

@@ -207,7 +207,7 @@ class OnnxSampler:
         return sampler
 
     def run(self, images: tuple[np.ndarray, ...], words: np.ndarray, state_norm: np.ndarray,
-            noise: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+            noise: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         import time
 
         t0 = time.perf_counter()
