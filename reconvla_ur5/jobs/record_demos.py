@@ -134,6 +134,7 @@ def _record_on_arm(args: argparse.Namespace, tasks: list[Task], command: str) ->
     from reconvla_ur5.control.build import open_ur5
     from reconvla_ur5.files import REPO_ROOT
     from reconvla_ur5.panel.recording import RecordingPanel
+    from reconvla_ur5.policy.dataset import FPS
     from reconvla_ur5.robot.arm import RobotFault, make_arm
     from reconvla_ur5.teleop.devices import KEY_HELP, KeyboardDevice, SpaceMouseDevice
     from reconvla_ur5.teleop.episode_store import EpisodeStore
@@ -152,6 +153,9 @@ def _record_on_arm(args: argparse.Namespace, tasks: list[Task], command: str) ->
             raise ValueError(f"{cfg.source}: [robot] kind is {cfg.robot.kind!r}; --robot ur5 needs a ur5 cell's config")
         if args.host:
             cfg = cfg.replace("robot", host=args.host)
+        if abs(cfg.loop.decision_dt_s * FPS - 1.0) > 1e-9:  # the session paces at the cell's rate
+            raise ValueError(f"{cfg.source}: [loop] decision_dt_s is {cfg.loop.decision_dt_s:g} s; a "
+                             f"demonstration set is recorded at {FPS} fps (decision_dt_s = {1 / FPS:g})")
         store = EpisodeStore.open(args.out, resume=args.resume, command=command)
         backend, cameras = open_ur5(cfg)
     except (ValueError, OSError) as err:   # OSError: unreachable controller or camera, unreadable file

@@ -8,6 +8,7 @@ import signal
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from support.arm_demos import TASK
+from support.cells import ur5_config
 
 from reconvla_ur5.cli import main as cli_main
 from reconvla_ur5.envs.tasks import load_task
@@ -81,3 +82,11 @@ def test_bad_input_is_one_line(tmp_path, capsys):
                               "--host", "127.0.0.254"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("record-demos:") and not (tmp_path / "y").exists()
+    # A cell deciding at 5 Hz would write 10 fps timestamps on 5 Hz frames: refused before anything.
+    slow = tmp_path / "slow.toml"
+    slow.write_text(ur5_config(loop="max_frame_age_s = 2.0\ndecision_dt_s = 0.2\n"))
+    assert record_demos.main(["--robot", "ur5", "--task", TASK, "--out", str(tmp_path / "z"),
+                              "--config", str(slow)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "decision_dt_s is 0.2 s; a demonstration set is recorded at 10 fps" in err[0]
+    assert not (tmp_path / "z").exists()
