@@ -11,7 +11,6 @@ SIGINT / SIGTERM end such a run cleanly.
 
 from __future__ import annotations
 
-import signal
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -24,6 +23,7 @@ from reconvla_ur5.control.operator import (
     Trial,
     TrialPlace,
 )
+from reconvla_ur5.stop_signals import StopSignals
 
 
 def run_episode(cfg, arm, cameras: dict, parts, task, condition: str, seed: int, folder: Path, *,
@@ -245,7 +245,7 @@ def run_episodes(cfg, *, task_name: str, condition: str, episodes: int, seed: in
     return summary
 
 
-class SignalStop:
+class SignalStop(StopSignals):
     """SIGINT and SIGTERM end a run of :func:`run_episodes` cleanly, in the main thread (the
     only one that may set handlers): while ``with SignalStop(operator) as stop:`` is open the
     first such signal aborts the run (no further episode) and raises
@@ -254,29 +254,24 @@ class SignalStop:
     While a finished episode is being recorded (the loop's status ``done``) nothing is raised:
     the run stops once the record and the summary are written. Raised outside an episode
     (loading, connecting), it ends the ``with`` block there. :attr:`signum` is the signal that
-    came; later ones are ignored, since the clean-up is bounded and must finish."""
+    came; later ones are ignored (``StopSignals``)."""
 
     def __init__(self, operator: OperatorChannel):
+        super().__init__(self._stop)
         self.operator = operator
-        self.signum: int | None = None
 
     def __enter__(self) -> Self:
         # Imported here: the loop brings the reliability layer, which `--help` does without.
         from reconvla_ur5.control.loop import Interrupted
 
         self._interrupted = Interrupted
-        self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
-        return self
+        return super().__enter__()
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        for s, handler in self._previous.items():
-            signal.signal(s, handler)
+        super().__exit__(exc_type, exc, tb)
         return isinstance(exc, self._interrupted)
 
-    def _handle(self, signum: int, frame) -> None:
-        if self.signum is not None:
-            return
-        self.signum = signum
+    def _stop(self, signum: int) -> None:
         self.operator.abort_run()  # no further episode, and a halted loop stops waiting
         if self.operator.status != LoopStatus.DONE:
             raise self._interrupted(signum)

@@ -27,6 +27,7 @@ from reconvla_ur5.envs.conditions import condition_names, load_condition
 from reconvla_ur5.envs.demos import ExecutionNoise, record
 from reconvla_ur5.envs.tasks import Task, demonstrated_task_names, load_task, task_names
 from reconvla_ur5.jobs.with_panel import add_panel_arguments, check_panel_arguments
+from reconvla_ur5.stop_signals import StopSignals
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
@@ -163,61 +164,57 @@ def _record_on_arm(args: argparse.Namespace, tasks: list[Task], command: str) ->
         return 2
     arm = make_arm(cfg, backend)
     device = None
-    stopped = {}
 
-    def on_signal(signum, frame):
-        stopped.setdefault("signum", signum)
+    def interrupt(signum: int) -> None:
         if session is not None:
             session.interrupt(f"signal {signal.Signals(signum).name}")
 
     session = panel = None
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with StopSignals(interrupt) as stop:  # the handlers restored after the clean-up below
         try:
-            # The keys ("w/s ±x ...") and the device come last: a terminal in raw mode shows no Ctrl-C.
-            device = SpaceMouseDevice(cfg.teleop) if args.teleop == "spacemouse" else KeyboardDevice(cfg.teleop)
-        except ConnectionError as err:
-            print(f"record-demos: {err}", file=sys.stderr)
-            return 2
-        session = RecordingSession(arm, cameras, store, tasks, device,
-                                   mode="freedrive" if args.teleop == "freedrive" else "teleop", teleop=cfg.teleop,
-                                   decision_dt_s=cfg.loop.decision_dt_s, max_frame_age_s=cfg.loop.max_frame_age_s,
-                                   max_episodes=args.episodes, log=log)
-        log(f"record-demos: {cfg.robot.host}, {args.teleop}; {KEY_HELP if args.teleop != 'spacemouse' else ''}")
-        log(f"record-demos: {len(store.episodes)} episodes in {args.out}")
-        if args.panel:
             try:
-                panel = RecordingPanel(session, host=args.panel_host, port=args.panel_port,
-                                       token=args.panel_token).start()
-            except RuntimeError as err:   # the port taken, the page process dead
+                # The keys ("w/s ±x ...") and the device come last: a terminal in raw mode shows no Ctrl-C.
+                device = SpaceMouseDevice(cfg.teleop) if args.teleop == "spacemouse" else KeyboardDevice(cfg.teleop)
+            except ConnectionError as err:
                 print(f"record-demos: {err}", file=sys.stderr)
                 return 2
-            log(f"record-demos: recording panel {panel.url}" + ("  (controls need the token)"
-                                                                if panel.require_token else ""))
-        if "signum" in stopped:
-            session.interrupt(f"signal {signal.Signals(stopped['signum']).name}")
-        try:
-            why = session.run()
-        except RobotFault as err:
-            why, rc = f"robot fault: {err}", 3
-        else:
-            rc = 128 + stopped["signum"] if "signum" in stopped else 0
-    finally:
-        if panel is not None:
-            panel.stop()
-        if device is not None:
-            device.close()
-        problem = arm.close()
-        if problem:
-            log(f"record-demos: {problem}")
-        for cam in cameras.values():
-            cam.stop()
-        backend.disconnect()
-        if store.saving:
-            log(f"record-demos: waiting for {store.saving} episode(s) being saved")
-        failed = store.close()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+            session = RecordingSession(arm, cameras, store, tasks, device,
+                                       mode="freedrive" if args.teleop == "freedrive" else "teleop", teleop=cfg.teleop,
+                                       decision_dt_s=cfg.loop.decision_dt_s, max_frame_age_s=cfg.loop.max_frame_age_s,
+                                       max_episodes=args.episodes, log=log)
+            log(f"record-demos: {cfg.robot.host}, {args.teleop}; {KEY_HELP if args.teleop != 'spacemouse' else ''}")
+            log(f"record-demos: {len(store.episodes)} episodes in {args.out}")
+            if args.panel:
+                try:
+                    panel = RecordingPanel(session, host=args.panel_host, port=args.panel_port,
+                                           token=args.panel_token).start()
+                except RuntimeError as err:   # the port taken, the page process dead
+                    print(f"record-demos: {err}", file=sys.stderr)
+                    return 2
+                log(f"record-demos: recording panel {panel.url}" + ("  (controls need the token)"
+                                                                    if panel.require_token else ""))
+            if stop.signum is not None:  # came before the session was there to hear it
+                interrupt(stop.signum)
+            try:
+                why = session.run()
+            except RobotFault as err:
+                why, rc = f"robot fault: {err}", 3
+            else:
+                rc = 128 + stop.signum if stop.signum is not None else 0
+        finally:
+            if panel is not None:
+                panel.stop()
+            if device is not None:
+                device.close()
+            problem = arm.close()
+            if problem:
+                log(f"record-demos: {problem}")
+            for cam in cameras.values():
+                cam.stop()
+            backend.disconnect()
+            if store.saving:
+                log(f"record-demos: waiting for {store.saving} episode(s) being saved")
+            failed = store.close()
     status = session.status()
     log(f"record-demos: {why}; {len(store.episodes)} episodes in {args.out} ({status.saved_this_session - len(failed)} "
         f"saved now, {status.discarded} dropped{f', {len(failed)} FAILED to save' if failed else ''})")

@@ -16,12 +16,11 @@ bind: browsers without it watch; their commands are refused.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 import time
 
 from reconvla_ur5.access import require_token_for
+from reconvla_ur5.stop_signals import StopSignals
 
 # From a signal to the end of the running episode: the loop's next step, then the arm's close
 # (bounded by its own deadlines) and the record.
@@ -130,38 +129,25 @@ def _serve(panel, args, starts, settings, command: str) -> int:
     episode through the loop's ending, with its record (``OperatorChannel.interrupt``: the
     loop runs on the panel's thread), and exits 128 + N as ``run`` does without a panel."""
     panel.start()
-    channel = panel.channel
-    came: list[int] = []
-
-    def on_signal(signum, _frame):
-        if not came:  # later signals are ignored: the ending is bounded and must finish
-            came.append(signum)
-            channel.interrupt(signum)
-
-    # Only the main thread may set handlers; a program that serves from another keeps its own.
-    on_main = threading.current_thread() is threading.main_thread()
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)} if on_main else {}
     print(f"operator panel: {panel.url}" + ("  (controls need the token)" if panel.require_token else ""),
           flush=True)
     ended = True
     try:
-        if args.panel_autostart:
-            panel.start_run_now(settings)
-        while not came:
-            time.sleep(0.2)
-            if args.panel_exit and starts and panel.wait_for_run(0):
-                break
-        if came:
-            ended = panel.wait_for_run(RUN_END_S)
+        with StopSignals(panel.channel.interrupt) as stop:
+            if args.panel_autostart:
+                panel.start_run_now(settings)
+            while stop.signum is None:
+                time.sleep(0.2)
+                if args.panel_exit and starts and panel.wait_for_run(0):
+                    break
+            if stop.signum is not None:
+                ended = panel.wait_for_run(RUN_END_S)
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
         panel.stop()
-    if came:
+    if stop.signum is not None:
         stopped = "the arm is stopped" if ended else f"the run did not end within {RUN_END_S:g} s"
-        print(f"reconvla-ur5 {command}: interrupted by signal {signal.Signals(came[0]).name}; {stopped}",
-              file=sys.stderr)
-        return 128 + came[0]
+        print(f"reconvla-ur5 {command}: interrupted by signal {stop.name}; {stopped}", file=sys.stderr)
+        return 128 + stop.signum
     if panel.run_error:
         print(f"reconvla-ur5 {command}: {panel.run_error}", file=sys.stderr)
         return 2
