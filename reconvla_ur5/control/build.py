@@ -6,6 +6,7 @@ cameras, artifacts); the loop itself has no such branches.
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -53,7 +54,16 @@ def load_reliability(cfg: LoopConfig):
 
 
 def load_policy(cfg: LoopConfig):
-    """The configured policy: from its checkpoint folder, or connected to its server."""
+    """The configured policy: from its checkpoint folder, or connected to its server. A torch
+    policy leaves torch on one thread: tiny models on shared CPUs contend (docs/conventions.md);
+    the ONNX policy and the remote client import no torch."""
+    policy = _load_policy(cfg)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    return policy
+
+
+def _load_policy(cfg: LoopConfig):
     p = cfg.policy
     if p.kind == "remote":
         from reconvla_ur5.policy.remote.client import RemotePolicy, check_compatible

@@ -11,7 +11,6 @@ SIGINT / SIGTERM end such a run cleanly.
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Self
@@ -201,8 +200,6 @@ def run_episodes(cfg, *, task_name: str, condition: str, episodes: int, seed: in
     # Load everything that can be missing before touching the robot.
     cqr, smd, threshold = load_reliability(cfg)
     policy = load_policy(cfg)
-    if "torch" in sys.modules:  # a torch policy (the ONNX one and CQR need none)
-        sys.modules["torch"].set_num_threads(1)  # tiny models on shared CPUs: threads contend (docs/conventions.md)
     try:
         check_parts(cfg, policy, cqr, smd)
     except ValueError:

@@ -96,6 +96,12 @@ def bound_colours(bounds: np.ndarray | None, k: int) -> np.ndarray:
     return out
 
 
+def token_field(gui, shown: bool):
+    """The operator-token box of one browser's controls (hidden when the panel needs none)."""
+    return gui.add_text("Token", initial_value="", visible=shown,
+                        hint="operator token: without it this browser can watch but not control")
+
+
 class _ClientControls:
     """One browser's control widgets (client-scoped, so each has its own token)."""
 
@@ -104,8 +110,7 @@ class _ClientControls:
         gui = client.gui
         s, ch = page.options.settings, page.options.choices
         with page._controls_folder:
-            self.token = gui.add_text("Token", initial_value="", visible=page.options.require_token,
-                                      hint="operator token: without it this browser can watch but not control")
+            self.token = token_field(gui, page.options.require_token)
             self.halt = gui.add_button("Halt", color="red", hint="stop motion now (servoStop)")
             self.pause = gui.add_button("Pause", color="yellow", hint="stop at the next step and wait for Resume")
             self.resume = gui.add_button("Resume", color="blue", hint="continue after a halt (asks to confirm)")

@@ -17,7 +17,7 @@ import html
 import numpy as np
 
 from reconvla_ur5.panel import protocol as p
-from reconvla_ur5.panel.page import Page
+from reconvla_ur5.panel.page import Page, token_field
 
 RECORDING_COLOUR, IDLE_COLOUR, GREY = "#e03131", "#495057", "#868e96"
 
@@ -29,8 +29,7 @@ class _RecordingControls:
         self.client = client
         gui = client.gui
         with page._controls_folder:
-            self.token = gui.add_text("Token", initial_value="", visible=page.options.require_token,
-                                      hint="operator token: without it this browser can watch but not control")
+            self.token = token_field(gui, page.options.require_token)
             self.start = gui.add_button("Start", color="green", hint="start recording an episode of the task")
             self.stop = gui.add_button("Stop (save)", color="blue", hint="end the episode and save it to the set")
             self.discard = gui.add_button("Discard", color="red", hint="end the episode without saving it")

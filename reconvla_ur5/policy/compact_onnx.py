@@ -151,8 +151,7 @@ class OnnxSampler:
     ``run(images, words, state_norm, noise)`` → ``(prefix_s, actions_norm, latents,
     last_velocity)``, ``prefix_s`` the prefix graph's seconds; images
     a tuple of ``(1, 3, S, S)`` uint8 arrays in the config's camera order, words ``(1, W)``
-    int64, state ``(1, 8)`` float32 normalised, noise ``(K, H, A)`` float32. Pickles as its
-    folder (the sessions are reopened).
+    int64, state ``(1, 8)`` float32 normalised, noise ``(K, H, A)`` float32.
     """
 
     def __init__(self, folder: str | Path):
@@ -176,9 +175,6 @@ class OnnxSampler:
                                              providers=["CPUExecutionProvider"])
         self._prefix_inputs = [i.name for i in self._prefix.get_inputs()]
         self._kv_names = [o.name for o in self._prefix.get_outputs()]
-
-    def __reduce__(self):
-        return (OnnxSampler, (self.folder,))
 
     @classmethod
     def open(cls, folder: str | Path) -> OnnxSampler | None:
